@@ -1,0 +1,182 @@
+"""Mitsuba/Dr.Jit start-up: find a usable libLLVM, choose the variant, import Mitsuba once.
+
+Every entry point calls :func:`init` before touching Mitsuba, because
+
+* Dr.Jit's LLVM backend needs libLLVM >= 17 (LLVM 14/15 cannot select ``llvm.minimum`` and crash
+  with "Cannot select fminimum"), located through ``DRJIT_LIBLLVM_PATH`` which must be set before
+  ``import mitsuba``;
+* ``mi.SamplingIntegrator`` and friends only exist after ``mi.set_variant``, so modules that subclass
+  Mitsuba types are imported after this (pitfalls G8).
+
+Variant choice, first match wins: the ``variant`` argument (from a config), the environment variable
+``GUIDING_VARIANT``, ``cuda_ad_rgb`` when a CUDA device answers, else ``llvm_ad_rgb``.
+"""
+from __future__ import annotations
+
+import ctypes
+import glob
+import os
+import re
+
+SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
+MIN_LLVM = 17
+ENV_VARIANT = "GUIDING_VARIANT"
+INSTALL_HINT = ("install libLLVM >= 17 (Debian/Ubuntu: 'apt-get install libllvm19') or set "
+                "DRJIT_LIBLLVM_PATH to a libLLVM.so of version >= 17")
+
+
+class UserError(Exception):
+    """An error caused by the user's input or machine; the CLI prints it as one line, no traceback."""
+
+
+_state: dict = {}
+
+
+def _llvm_version(path: str) -> int | None:
+    """Major version of a libLLVM file, read from its name (libLLVM-19.so, libLLVM.so.19.1, ...)."""
+    name = os.path.basename(os.path.realpath(path))
+    m = re.search(r"libLLVM[-.]?(?:so\.)?(\d+)", name)
+    return int(m.group(1)) if m else None
+
+
+def find_libllvm() -> str | None:
+    """Newest libLLVM >= 17 on the usual library paths, or None."""
+    patterns = ["/usr/lib/x86_64-linux-gnu/libLLVM*.so*", "/usr/lib/aarch64-linux-gnu/libLLVM*.so*",
+                "/usr/lib/llvm-*/lib/libLLVM*.so*", "/usr/lib64/libLLVM*.so*", "/usr/local/lib/libLLVM*.so*",
+                "/opt/homebrew/opt/llvm/lib/libLLVM.dylib", "/usr/local/opt/llvm/lib/libLLVM.dylib"]
+    found = []
+    for pattern in patterns:
+        for path in glob.glob(pattern):
+            version = _llvm_version(path)
+            if version is not None and version >= MIN_LLVM and os.path.isfile(path):
+                found.append((version, os.path.realpath(path)))
+    return max(found)[1] if found else None
+
+
+def ensure_libllvm() -> str:
+    """Set DRJIT_LIBLLVM_PATH to a usable libLLVM (unless set already) and return it."""
+    path = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if path:
+        if not os.path.isfile(path):
+            raise UserError(f"DRJIT_LIBLLVM_PATH={path} does not exist; {INSTALL_HINT}")
+        version = _llvm_version(path)
+        if version is not None and version < MIN_LLVM:
+            raise UserError(f"DRJIT_LIBLLVM_PATH={path} is LLVM {version}, which crashes Dr.Jit; {INSTALL_HINT}")
+        return path
+    path = find_libllvm()
+    if path is None:
+        raise UserError(f"no libLLVM >= {MIN_LLVM} found; {INSTALL_HINT}")
+    os.environ["DRJIT_LIBLLVM_PATH"] = path
+    return path
+
+
+def cuda_available() -> bool:
+    """True when the CUDA driver loads and reports at least one device (no Mitsuba import needed)."""
+    try:
+        cuda = ctypes.CDLL("libcuda.so.1")
+    except OSError:
+        return False
+    count = ctypes.c_int(0)
+    try:
+        return cuda.cuInit(0) == 0 and cuda.cuDeviceGetCount(ctypes.byref(count)) == 0 and count.value > 0
+    except AttributeError:
+        return False
+
+
+def choose_variant(variant: str | None = None) -> str:
+    """The variant to use (see module docstring); raises UserError for an unknown name."""
+    source = "config" if variant else ENV_VARIANT
+    variant = variant or os.environ.get(ENV_VARIANT) or ("cuda_ad_rgb" if cuda_available() else "llvm_ad_rgb")
+    if variant not in SUPPORTED_VARIANTS:
+        raise UserError(f"unknown variant '{variant}' (from {source}); "
+                        f"supported: {', '.join(SUPPORTED_VARIANTS)}")
+    return variant
+
+
+def init(variant: str | None = None):
+    """Import Mitsuba with the chosen variant set; returns the ``mitsuba`` module.
+
+    Calling it again with the same (or no) variant is free; asking for a different variant after
+    Mitsuba types were subclassed is refused, because those classes would belong to the old variant.
+    """
+    if "variant" in _state:
+        if variant is not None and variant != _state["variant"]:
+            raise UserError(f"variant already set to {_state['variant']}; cannot switch to {variant} "
+                            "in the same process")
+        return _state["mi"]
+    chosen = choose_variant(variant)
+    if chosen.startswith("llvm"):
+        ensure_libllvm()
+    import mitsuba as mi
+    try:
+        mi.set_variant(chosen)
+    except (ImportError, AttributeError) as exc:
+        raise UserError(f"variant {chosen} cannot be used here: {exc}") from None
+    _state.update(variant=chosen, mi=mi)
+    return mi
+
+
+def variant() -> str:
+    """The variant chosen by :func:`init` (initialising with defaults if needed)."""
+    init()
+    return _state["variant"]
+
+
+def provenance() -> dict:
+    """Versions and device to store beside every number."""
+    import platform
+    mi = init()
+    import drjit as dr
+    info = {"variant": _state["variant"], "mitsuba": mi.__version__, "drjit": dr.__version__,
+            "python": platform.python_version(), "machine": platform.machine(),
+            "cpu_count": os.cpu_count(), "device": "cpu"}
+    if _state["variant"].startswith("llvm"):
+        info["libllvm"] = os.environ.get("DRJIT_LIBLLVM_PATH")
+    else:
+        info["device"] = "cuda"
+    info["git"] = git_revision()
+    return info
+
+
+def git_revision() -> dict:
+    """Commit and dirty flag of the checkout this code runs from (None outside git)."""
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": dirty}
+
+
+def setup_libllvm() -> int:
+    """``make setup`` step, stdlib only: install Debian's libllvm19 when no libLLVM >= 17 exists.
+
+    Installs only where it can (root and apt-get); elsewhere it prints what to install and returns 0,
+    because a machine may use the CUDA variant alone. Returns non-zero only if an install failed.
+    """
+    import shutil
+    import subprocess
+    import sys
+    path = os.environ.get("DRJIT_LIBLLVM_PATH")
+    if (path and os.path.isfile(path)) or find_libllvm():
+        return 0
+    if hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("apt-get"):
+        print("installing libllvm19 (Dr.Jit's LLVM backend needs libLLVM >= 17)", flush=True)
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.STDOUT}
+        if subprocess.run(["apt-get", "install", "-y", "-q", "libllvm19"], **quiet).returncode != 0:
+            subprocess.run(["apt-get", "update", "-q"], **quiet)
+            if subprocess.run(["apt-get", "install", "-y", "-q", "libllvm19"], **quiet).returncode != 0:
+                print(f"error: apt-get could not install libllvm19; {INSTALL_HINT}", file=sys.stderr)
+                return 1
+        return 0
+    print(f"warning: no libLLVM >= {MIN_LLVM} here and no root/apt-get to install it; {INSTALL_HINT}",
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(setup_libllvm())

@@ -1,0 +1,68 @@
+"""Tracer benchmark: native ``path`` vs our PT on the same scene, interleaved in one process.
+
+Protocol (tracer.md §7.11): one warm-up pass of each side (kernels compiled and cached), then
+``rounds`` rounds of one pass per side in alternating order (A B, B A, ...). Every pass is timed with
+Dr.Jit synchronised (the image is copied to the host, which waits for the kernel). Throughput is
+samples (W·H·spp) per second; the ratio is the median over rounds of native_time / our_time, each
+round's two passes measured back to back, so drift in machine load cancels. Both sides compute the
+same estimator: NEE with power-heuristic MIS and Russian roulette from depth 5, as native does it.
+"""
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+import drjit as dr
+import numpy as np
+
+
+def _timed(fn):
+    dr.sync_thread()
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    dr.sync_thread()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def bench_tracer(args) -> int:
+    from harness import backend, scenes
+    from harness.tracer import Tracer, TracerConfig, native_render
+    scene, desc = scenes.load(args.scene, args.width, args.height)
+    events = -1 if args.max_depth == -1 else args.max_depth - 1
+    sides = {"native": lambda seed: native_render(scene, args.max_depth, args.spp, seed)}
+    ours = Tracer(scene, TracerConfig(max_scattering_events=events, execution="megakernel"))
+    sides["ours"] = lambda seed: ours.render_pass(args.spp, seed)
+    if args.wavefront:
+        wave = Tracer(scene, TracerConfig(max_scattering_events=events, execution="wavefront"))
+        sides["wavefront"] = lambda seed: wave.render_pass(args.spp, seed)
+    for name, fn in sides.items():  # warm-up: compile (or load from the kernel cache)
+        fn(0)
+    times = {name: [] for name in sides}
+    names = list(sides)
+    for r in range(args.rounds):
+        order = names if r % 2 == 0 else names[::-1]
+        for name in order:
+            times[name].append(_timed(lambda: sides[name](1 + r))[0])
+    samples = args.width * args.height * args.spp
+    msps = {name: samples / statistics.median(t) / 1e6 for name, t in times.items()}
+    ratios = [n / o for n, o in zip(times["native"], times["ours"])]
+    result = {"scene": desc["name"], "width": args.width, "height": args.height, "spp": args.spp,
+              "max_depth": args.max_depth, "rounds": args.rounds,
+              "native_msps": round(msps["native"], 4), "ours_msps": round(msps["ours"], 4),
+              "ratio": round(statistics.median(ratios), 4),
+              "ratio_min": round(min(ratios), 4), "ratio_max": round(max(ratios), 4)}
+    if args.wavefront:
+        result["wavefront_msps"] = round(msps["wavefront"], 4)
+        result["wavefront_ratio"] = round(statistics.median(
+            [n / w for n, w in zip(times["native"], times["wavefront"])]), 4)
+    prov = backend.provenance()
+    result.update(variant=prov["variant"], device=prov["device"], cpu_count=prov["cpu_count"])
+    print(f"scene {desc['name']} {args.width}x{args.height}, {args.spp} spp, max_depth {args.max_depth}, "
+          f"{prov['variant']}, {args.rounds} rounds (medians)")
+    for name in names:
+        print(f"  {name:10s} {msps[name]:8.3f} Msamples/s   (pass {statistics.median(times[name]) * 1e3:.0f} ms)")
+    print(f"  ratio ours/native {result['ratio']:.3f} (min {result['ratio_min']:.3f}, max {result['ratio_max']:.3f})")
+    if args.json:
+        print(json.dumps(result))
+    return 0

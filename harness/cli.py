@@ -1,0 +1,106 @@
+"""``python -m harness``: references, the tracer benchmark and the PT reproduction run.
+
+User errors (a missing scene, a bad spp, an unknown variant, ...) print one line ``error: ...`` on
+stderr and exit with status 2, before any work starts and without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from harness.backend import UserError
+
+
+def _positive(name):
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got '{text}'") from None
+        if value <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be positive, got {value}")
+        return value
+    return parse
+
+
+def _max_depth(text):
+    value = int(text)
+    if value == 0 or value < -1:
+        raise argparse.ArgumentTypeError(f"--max-depth must be -1 (unbounded) or >= 1, got {value}")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, like every other user error
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m harness", description=__doc__.splitlines()[0])
+    p.add_argument("--variant", help="Mitsuba variant (default: $GUIDING_VARIANT, else cuda_ad_rgb if a GPU, else llvm_ad_rgb)")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    ref = sub.add_parser("reference", help="render (or reuse) a native-path reference EXR")
+    ref.add_argument("scene", help="built-in scene name or path to a Mitsuba 3 XML file")
+    ref.add_argument("--spp", type=_positive("--spp"), default=4096)
+    ref.add_argument("--width", type=_positive("--width"))
+    ref.add_argument("--height", type=_positive("--height"))
+    ref.add_argument("--max-depth", type=_max_depth, default=7,
+                     help="Mitsuba convention: scattering events + 1 (default 7 = 6 events)")
+    ref.add_argument("--out", help="reference folder (default results/references)")
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    bsub = bench.add_subparsers(dest="bench", required=True, parser_class=_Parser)
+    bt = bsub.add_parser("tracer", help="native path vs our PT, interleaved in one process")
+    bt.add_argument("--scene", default="cornell-box")
+    bt.add_argument("--width", type=_positive("--width"), default=320)
+    bt.add_argument("--height", type=_positive("--height"), default=180)
+    bt.add_argument("--spp", type=_positive("--spp"), default=64)
+    bt.add_argument("--max-depth", type=_max_depth, default=7,
+                    help="Mitsuba convention: scattering events + 1 (default 7 = 6 events)")
+    bt.add_argument("--rounds", type=_positive("--rounds"), default=7)
+    bt.add_argument("--wavefront", action="store_true", help="also time the wavefront execution path")
+    bt.add_argument("--json", action="store_true", help="last line: one JSON object")
+
+    rep = sub.add_parser("reproduce", help="render the configured scenes with PT and write a relMSE table")
+    rep.add_argument("config", help="YAML config (see configs/reproduce-pt.yaml)")
+    rep.add_argument("--out", help="output folder (default results/<config name>)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from harness import backend
+        backend.init(args.variant)
+        if args.command == "reference":
+            return _reference(args)
+        if args.command == "bench" and args.bench == "tracer":
+            from harness.bench import bench_tracer
+            return bench_tracer(args)
+        if args.command == "reproduce":
+            from harness.reproduce import reproduce
+            return reproduce(args.config, args.out)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # config errors (unknown keys, bad values) are user errors too
+        from methods.base import ConfigError
+        if isinstance(exc, ConfigError):
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        raise
+    return 1
+
+
+def _reference(args) -> int:
+    from harness import reference, scenes
+    scene, desc = scenes.load(args.scene, args.width, args.height)
+    kwargs = {"folder": args.out} if args.out else {}
+    image, meta, status = reference.get_reference(args.scene, max_depth=args.max_depth, spp=args.spp,
+                                                  scene=scene, desc=desc, **kwargs)
+    path = reference.reference_path(desc["name"], meta["width"], meta["height"], meta["max_depth"],
+                                    args.out or reference.DEFAULT_DIR)
+    print(f"{status}: {path} ({meta['width']}x{meta['height']}, max_depth {meta['max_depth']}, {meta['spp']} spp)")
+    return 0

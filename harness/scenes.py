@@ -1,0 +1,176 @@
+"""Scenes by name or by path: the built-in ones, authored here as Mitsuba dicts, and any Mitsuba 3 XML file.
+
+Every scene is loaded with the experiment's resolution and sampler; the integrator in a file is
+ignored (ours replaces it). :func:`scene_key` is the content hash that keys cached references.
+
+Built-in scenes (their README entries are in ``scenes/README.md``):
+
+* ``cornell-box``: Mitsuba's Cornell box, diffuse, mostly direct light (the easy case).
+* ``cornell-glossy``: the same room with a rough conductor, rough plastic, a smooth glass sphere and a
+  mirror (glossy and delta lobes: product sampling and the delta paths are exercised).
+* ``furnace``: the camera inside a closed box whose walls all emit ``Le`` and reflect diffusely with
+  albedo ``rho``: every pixel's expected value is ``Le * (1 - rho**d) / (1 - rho)`` for Mitsuba
+  ``max_depth = d`` (:func:`furnace_expected`), an analytic answer for bias tests.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import xml.etree.ElementTree as ET
+
+from harness.backend import UserError, init
+
+FURNACE_LE = 0.5
+FURNACE_ALBEDO = 0.6
+MAX_PIXELS = 16384 * 16384
+
+
+def _transform(mi, *ops):
+    t = mi.ScalarTransform4f()
+    for op, args in ops:
+        t = t @ getattr(mi.ScalarTransform4f, op)(*args)
+    return t
+
+
+def _sensor(base: dict, width: int, height: int, rfilter: str | None = None) -> dict:
+    sensor = dict(base)
+    film = dict(sensor["film"])
+    film.update(width=width, height=height)
+    if rfilter:
+        film["rfilter"] = {"type": rfilter}
+    sensor["film"] = film
+    sensor["sampler"] = {"type": "independent", "sample_count": 16}
+    return sensor
+
+
+def cornell_box(mi, width=128, height=128) -> dict:
+    d = mi.cornell_box()
+    d.pop("integrator")
+    d["sensor"] = _sensor(d["sensor"], width, height)
+    return d
+
+
+def cornell_glossy(mi, width=128, height=128) -> dict:
+    d = cornell_box(mi, width, height)
+    d["large-box"]["bsdf"] = {"type": "roughconductor", "material": "Au", "distribution": "ggx", "alpha": 0.15}
+    d["small-box"]["bsdf"] = {"type": "roughplastic", "distribution": "ggx", "alpha": 0.3,
+                              "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.3, 0.7]}}
+    d["back"]["bsdf"] = {"type": "roughconductor", "material": "Al", "distribution": "beckmann", "alpha": 0.05}
+    d["glass-sphere"] = {"type": "sphere", "center": [0.45, 0.15, 0.35], "radius": 0.2,
+                         "bsdf": {"type": "dielectric", "int_ior": 1.5}}
+    d["mirror-sphere"] = {"type": "sphere", "center": [-0.55, 0.5, 0.3], "radius": 0.15,
+                          "bsdf": {"type": "conductor", "material": "none"}}
+    d["plastic-sphere"] = {"type": "sphere", "center": [-0.1, -0.8, 0.55], "radius": 0.18,
+                           "bsdf": {"type": "plastic", "diffuse_reflectance": {"type": "rgb", "value": [0.8, 0.2, 0.1]}}}
+    return d
+
+
+def furnace(mi, width=32, height=32) -> dict:
+    wall = {"type": "diffuse", "reflectance": {"type": "rgb", "value": FURNACE_ALBEDO}}
+    d = {"type": "scene",
+         "sensor": {"type": "perspective", "fov": 70,
+                    "to_world": mi.ScalarTransform4f().look_at(origin=[0.1, 0.2, 0.3], target=[0, 0, -1], up=[0, 1, 0]),
+                    "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgb",
+                             "rfilter": {"type": "gaussian"}},
+                    "sampler": {"type": "independent", "sample_count": 16}},
+         "box": {"type": "cube", "flip_normals": True, "bsdf": wall,
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": FURNACE_LE}}}}
+    return d
+
+
+BUILTIN = {"cornell-box": cornell_box, "cornell-glossy": cornell_glossy, "furnace": furnace}
+
+
+def furnace_expected(max_depth: int, le: float = FURNACE_LE, rho: float = FURNACE_ALBEDO) -> float:
+    """Expected pixel value of the furnace at Mitsuba ``max_depth`` (emission seen at depths 1..d)."""
+    return le * (1.0 - rho ** max_depth) / (1.0 - rho)
+
+
+def _check_resolution(width, height):
+    for name, v in (("width", width), ("height", height)):
+        if v is not None and (not isinstance(v, int) or v <= 0):
+            raise UserError(f"resolution {name} must be a positive integer, got {v}")
+    if width and height and width * height > MAX_PIXELS:
+        raise UserError(f"resolution {width}x{height} is too large")
+
+
+def describe(scene_spec: str, width: int | None = None, height: int | None = None) -> dict:
+    """What to load: a built-in dict or XML text with overrides applied, and its content key."""
+    _check_resolution(width, height)
+    if scene_spec in BUILTIN:
+        mi = init()
+        kwargs = {k: v for k, v in (("width", width), ("height", height)) if v}
+        d = BUILTIN[scene_spec](mi, **kwargs)
+        digest = hashlib.sha256(repr(sorted(_plain(d).items())).encode()).hexdigest()
+        return {"kind": "builtin", "name": scene_spec, "dict": d, "key": digest}
+    path = os.path.abspath(scene_spec)
+    if not os.path.exists(path):
+        known = ", ".join(BUILTIN)
+        raise UserError(f"scene '{scene_spec}' is neither a built-in scene ({known}) nor an existing file")
+    try:
+        tree = ET.parse(path)
+    except ET.ParseError as exc:
+        raise UserError(f"cannot parse scene file {path}: {exc}") from None
+    root = tree.getroot()
+    for integrator in root.findall("integrator"):
+        root.remove(integrator)
+    films = root.findall("./sensor/film")
+    if not films:
+        raise UserError(f"scene file {path} has no <sensor> with a <film>")
+    for film in films:
+        for key, value in (("width", width), ("height", height)):
+            if value:
+                nodes = [c for c in film if c.get("name") == key]
+                if nodes:
+                    for node in nodes:
+                        node.set("value", str(value))
+                else:
+                    ET.SubElement(film, "integer", name=key, value=str(value))
+    text = ET.tostring(root, encoding="unicode")
+    h = hashlib.sha256(text.encode())
+    folder = os.path.dirname(path)
+    for node in root.iter():
+        if node.get("name") == "filename":
+            ref = os.path.join(folder, node.get("value", ""))
+            if os.path.isfile(ref):
+                with open(ref, "rb") as fh:
+                    h.update(hashlib.sha256(fh.read()).digest())
+    return {"kind": "file", "name": os.path.splitext(os.path.basename(path))[0], "xml": text,
+            "folder": folder, "key": h.hexdigest()}
+
+
+def _plain(d):
+    """A JSON-able view of a scene dict (transforms as their matrices) for hashing."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out[k] = _plain(v)
+        elif isinstance(v, (int, float, str, bool, list, tuple)) or v is None:
+            out[k] = v
+        else:
+            out[k] = str(v)
+    return json.loads(json.dumps(out, sort_keys=True, default=str))
+
+
+def load(scene_spec: str, width: int | None = None, height: int | None = None):
+    """Load a scene by built-in name or XML path; returns (mi.Scene, description dict)."""
+    mi = init()
+    desc = describe(scene_spec, width, height)
+    try:
+        if desc["kind"] == "builtin":
+            scene = mi.load_dict(desc["dict"])
+        else:
+            resolver = mi.Thread.thread().file_resolver()
+            resolver.prepend(desc["folder"])
+            try:
+                scene = mi.load_string(desc["xml"])
+            finally:
+                resolver.clear()
+                resolver.append(os.getcwd())
+    except RuntimeError as exc:
+        message = str(exc).strip().splitlines()[-1] if str(exc).strip() else repr(exc)
+        raise UserError(f"Mitsuba cannot load scene '{scene_spec}': {message}") from None
+    if not scene.sensors():
+        raise UserError(f"scene '{scene_spec}' has no sensor")
+    return scene, desc

@@ -1,0 +1,145 @@
+"""The contract between the shared tracer and a guiding method.
+
+A method is a *guide*. At every path vertex that has a smooth BSDF component the tracer hands it a
+:class:`Query` (world-space position, shading normal and ``wi``, the direction towards the previous
+vertex, Mitsuba's convention) and asks, in one call (:meth:`Guide.vertex`), for
+
+* ``alpha``: the probability of sampling the BSDF instead of the guide (the one-sample mixture
+  ``alpha * p_bsdf + (1 - alpha) * p_guide`` lives in the tracer, never in a method);
+* a guide direction ``wo`` drawn from the 2D sample ``u2`` and its pdf;
+* the guide pdf at the BSDF-sampled direction and at the NEE direction (both needed for MIS with the
+  mixture pdf, pitfalls B3).
+
+All pdfs are solid-angle densities on the full sphere in world space. After a training pass the tracer
+calls :meth:`Guide.update` with :class:`Records`, carrying only the fields named in
+``record_fields``. Delta lobes are never guided and never recorded.
+
+Two kinds of guides exist: pure Dr.Jit guides (``host = False``) are traced into the tracer's kernels,
+so they also run inside the symbolic megakernel; host guides (``host = True``, PyTorch or NumPy) get
+evaluated, compacted batches holding only the lanes that need a query, between two kernels of the
+per-bounce wavefront. A new method is one module with a ``Guide`` subclass and one line in
+``methods/__init__.py``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+# Fields a method may ask the tracer to record at training vertices (see Records).
+RECORD_FIELDS = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "bounce", "sample_index"})
+
+
+class ConfigError(ValueError):
+    """A method or tracer configuration names a key that does not exist or has a bad value."""
+
+
+@dataclass
+class Query:
+    """Per-lane vertex data handed to a guide, world space (Dr.Jit arrays of one width)."""
+    p: Any   # mi.Point3f: vertex position
+    n: Any   # mi.Vector3f: shading normal
+    wi: Any  # mi.Vector3f: unit direction towards the previous vertex (Mitsuba's si.wi, in world space)
+
+
+@dataclass
+class GuideVertex:
+    """What a guide returns for one batch of queries (Dr.Jit arrays of the query's width)."""
+    alpha: Any     # mi.Float in [0, 1]: probability of sampling the BSDF
+    wo: Any        # mi.Vector3f: direction drawn from the guide
+    pdf_wo: Any    # mi.Float: guide pdf at wo
+    pdf_bsdf: Any  # mi.Float: guide pdf at the BSDF-sampled direction
+    pdf_nee: Any   # mi.Float: guide pdf at the NEE direction
+
+
+@dataclass
+class Records:
+    """Training records of one pass: one row per guided, non-delta vertex whose path went on.
+
+    ``Li`` is the incident radiance estimate arriving along ``wo`` (RGB), *not* divided by ``pdf``;
+    ``pdf`` is the mixture pdf that produced ``wo``; ``bsdf_cos`` is f(wi, wo)·|cos| (RGB). Fields a
+    method did not ask for are None. ``counts`` says how many candidate records were dropped and why.
+    """
+    p: Any = None
+    n: Any = None
+    wi: Any = None
+    wo: Any = None
+    pdf: Any = None
+    bsdf_cos: Any = None
+    Li: Any = None
+    bounce: Any = None
+    sample_index: Any = None
+    size: int = 0
+    counts: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GuideConfig:
+    """Base of every method's configuration; YAML carries overrides of these fields only."""
+
+
+def make_config(config_cls, overrides: dict | None = None):
+    """Build ``config_cls`` from overrides, failing on unknown keys with the closest matches named."""
+    overrides = dict(overrides or {})
+    names = [f.name for f in dataclasses.fields(config_cls)]
+    for key in overrides:
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=3)
+            hint = f"; did you mean {', '.join(close)}?" if close else f"; known keys: {', '.join(names) or 'none'}"
+            raise ConfigError(f"unknown key '{key}' for {config_cls.__qualname__}{hint}")
+    return config_cls(**overrides)
+
+
+class Guide:
+    """Base class of all guiding methods; see the module docstring for the contract."""
+    Config: ClassVar[type] = GuideConfig
+    name: ClassVar[str] = "guide"
+    #: True for a guide that never samples (PT): the tracer then skips every guide computation and
+    #: draws no strategy-selection sample, so PT consumes random numbers exactly like Mitsuba's ``path``.
+    bsdf_only: ClassVar[bool] = False
+    #: True for guides computed outside Dr.Jit (PyTorch/NumPy); they need the per-bounce wavefront.
+    host: ClassVar[bool] = False
+    #: Record fields the guide learns from; empty means the method needs no training passes.
+    record_fields: ClassVar[frozenset] = frozenset()
+
+    def __init__(self, config=None, **overrides):
+        if config is None:
+            config = make_config(self.Config, overrides)
+        elif overrides:
+            config = dataclasses.replace(config, **overrides)
+        self.config = config
+        unknown = set(self.record_fields) - RECORD_FIELDS
+        if unknown:
+            raise ConfigError(f"{type(self).__name__} asks for unknown record fields {sorted(unknown)}")
+
+    # ---- called by the tracer ------------------------------------------------------------------
+    def prepare(self, scene) -> None:
+        """Called once before the first pass (e.g. to read the scene bounds)."""
+
+    def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active) -> GuideVertex:
+        """All guide quantities of one vertex batch. The default composes the three methods below;
+        a host guide overrides it to answer with one batched model evaluation."""
+        wo, pdf_wo = self.sample(query, u2, active)
+        return GuideVertex(alpha=self.bsdf_fraction(query, active), wo=wo, pdf_wo=pdf_wo,
+                           pdf_bsdf=self.pdf(query, wo_bsdf, active), pdf_nee=self.pdf(query, wo_nee, active))
+
+    def update(self, records: Records) -> dict:
+        """Learn from one training pass; returns statistics to log (may be empty)."""
+        return {}
+
+    # ---- what a method implements ---------------------------------------------------------------
+    def bsdf_fraction(self, query: Query, active):
+        raise NotImplementedError
+
+    def sample(self, query: Query, u2, active):
+        """Direction drawn from the guide with the 2D sample ``u2`` and its solid-angle pdf."""
+        raise NotImplementedError
+
+    def pdf(self, query: Query, wo, active):
+        """Solid-angle pdf of the guide at world-space direction ``wo``."""
+        raise NotImplementedError
+
+    @property
+    def needs_training(self) -> bool:
+        return bool(self.record_fields)
