@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness import backend
-from methods.base import ConfigError, GuideVertex, Query, Records, make_config
+from methods.base import RECORD_FIELDS, ConfigError, GuideVertex, Query, Records, make_config
 
 mi = backend.init()
 import drjit as dr  # noqa: E402  (after the variant is set)
@@ -269,7 +269,12 @@ class Tracer:
             query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi))
             wo_em = si.to_world(wo_em_local) if self.nee else dr.zeros(mi.Vector3f)
             g = self._guide_vertex(query, s2, wo, wo_em, guided, (si, bs, bsdf_weight, f_em, pdf_em_bsdf, u_select))
-            alpha = dr.select(guided, dr.clip(g.alpha, 0.0, 1.0), 1.0)
+            # A non-finite guide output is counted; alpha falls back to 1 (BSDF sampling) and a bad
+            # pdf to 0, so it can never reach the image (pitfalls H7).
+            bad_guide = guided & ~(dr.isfinite(g.alpha) & dr.isfinite(g.pdf_wo) & dr.isfinite(g.pdf_bsdf)
+                                   & dr.isfinite(g.pdf_nee) & _finite(g.wo))
+            g.pdf_wo, g.pdf_bsdf, g.pdf_nee = (dr.select(dr.isfinite(x), x, 0.0) for x in (g.pdf_wo, g.pdf_bsdf, g.pdf_nee))
+            alpha = dr.select(guided & dr.isfinite(g.alpha), dr.clip(g.alpha, 0.0, 1.0), 1.0)
             pick_guide = guided & (u_select >= alpha)
             f_g, pdf_g_bsdf = bsdf.eval_pdf(ctx, si, si.to_local(g.wo), pick_guide)
             delta_pick = ~pick_guide & sampled_delta
@@ -286,6 +291,7 @@ class Tracer:
             sampled_delta = delta_pick
             null = ~pick_guide & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
         else:
+            bad_guide = mi.Bool(False)
             f_wo = bsdf_weight * bs.pdf
             null = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
 
@@ -318,7 +324,7 @@ class Tracer:
             beta_rr = dr.select(rr_active, beta_next * dr.rcp(rr_prob), beta_next)
             alive &= ~rr_active | rr_continue
 
-        n_bad = s.n_bad + dr.select(active & (bad_em | bad_nee | bad_beta), 1, 0)
+        n_bad = s.n_bad + dr.select(active & (bad_em | bad_nee | bad_beta | bad_guide), 1, 0)
         new = PathState(
             ray=si.spawn_ray(wo), beta=beta_rr, eta=eta_next, depth=depth, L=L,
             valid_ray=s.valid_ray | (active & si.is_valid() & ~null), prev_it=_interaction(si),
@@ -384,7 +390,7 @@ class Tracer:
         Suffix sums are built back to front, so nothing is subtracted (no cancellation).
         """
         target = self.config.record_target
-        wanted = set(self.guide.record_fields) or {"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li"}
+        wanted = set(self.guide.record_fields) or set(RECORD_FIELDS)  # no declaration: everything
         n_bounces = len(bounces)
         zero = mi.Spectrum(0.0)
         suffix = [zero] * (n_bounces + 2)  # suffix[j] = sum_{i >= j} (E_i + NEE_i)
@@ -434,7 +440,7 @@ class Tracer:
 def _concat(chunks):
     """Concatenate Dr.Jit arrays of one type along the lane axis."""
     t = type(chunks[0])
-    if dr.depth(t) > 1:
+    if dr.depth_v(t) > 1:
         return t(*[_concat([c[i] for c in chunks]) for i in range(len(chunks[0]))])
     out = dr.empty(t, sum(dr.width(c) for c in chunks))
     offset = 0

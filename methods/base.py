@@ -73,6 +73,17 @@ class Records:
     size: int = 0
     counts: dict = dataclasses.field(default_factory=dict)
 
+    def numpy(self) -> dict:
+        """Host copies of the present fields, (N,) or (N, C) NumPy arrays (Dr.Jit gives (C, N))."""
+        import numpy as np
+        out = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in RECORD_FIELDS and value is not None:
+                a = np.array(value)
+                out[f.name] = a.T if a.ndim == 2 else a
+        return out
+
 
 @dataclass(frozen=True)
 class GuideConfig:

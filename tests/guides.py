@@ -1,0 +1,110 @@
+"""Non-trivial guides for testing the tracer's mixture: a fixed world-space lobe plus a uniform floor.
+
+pdf(w) = u/(4π) + (1-u)·(k+1)/(2π)·max(0, d·w)^k: normalised on the sphere, zero-free thanks to the
+uniform part. ``LobeGuide`` is pure Dr.Jit (runs in the megakernel), ``TorchLobeGuide`` computes the
+same in PyTorch on the host (wavefront path), so the two execution paths can be compared.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import numpy as np
+import mitsuba as mi
+
+from methods.base import Guide, GuideConfig, GuideVertex
+
+
+@dataclass(frozen=True)
+class LobeConfig(GuideConfig):
+    direction: tuple = (0.3, 0.9, -0.3)   # lobe axis, world space (normalised on use)
+    exponent: float = 8.0
+    uniform: float = 0.25                 # share of the uniform-sphere component
+    alpha: float = 0.3                    # BSDF-selection probability
+    nan_every: int = 0                    # >0: every n-th lane gets a NaN pdf (robustness tests)
+
+
+class LobeGuide(Guide):
+    Config = LobeConfig
+    name = "test-lobe"
+
+    def _axis_tuple(self):
+        d = self.config.direction
+        norm = math.sqrt(sum(c * c for c in d))
+        return tuple(c / norm for c in d)
+
+    def _axis(self):
+        return mi.Vector3f(*self._axis_tuple())
+
+    def bsdf_fraction(self, query, active):
+        return mi.Float(self.config.alpha)
+
+    def sample(self, query, u2, active):
+        c, k = self.config, self.config.exponent
+        pick_uniform = u2.x < c.uniform
+        ux = dr.select(pick_uniform, u2.x / c.uniform, (u2.x - c.uniform) / (1.0 - c.uniform))
+        ux = dr.clip(ux, 0.0, 1.0 - 1e-7)
+        u = mi.Point2f(ux, u2.y)
+        w_uniform = mi.warp.square_to_uniform_sphere(u)
+        cos_t = dr.power(1.0 - ux, 1.0 / (k + 1.0))
+        sin_t = dr.safe_sqrt(1.0 - cos_t * cos_t)
+        phi = 2.0 * dr.pi * u.y
+        local = mi.Vector3f(sin_t * dr.cos(phi), sin_t * dr.sin(phi), cos_t)
+        w_lobe = mi.Frame3f(self._axis()).to_world(local)
+        wo = dr.normalize(dr.select(pick_uniform, w_uniform, w_lobe))
+        return wo, self.pdf(query, wo, active)
+
+    def pdf(self, query, wo, active):
+        c, k = self.config, self.config.exponent
+        cos_t = dr.maximum(dr.dot(self._axis(), wo), 0.0)
+        p = c.uniform / (4 * dr.pi) + (1.0 - c.uniform) * (k + 1.0) / (2 * dr.pi) * dr.power(cos_t, k)
+        if c.nan_every:
+            idx = dr.arange(mi.UInt32, dr.width(wo))
+            p = dr.select(idx % c.nan_every == 0, dr.nan, p)
+        return p
+
+
+class TorchLobeGuide(LobeGuide):
+    """The same guide computed in PyTorch on host batches (compacted lanes only)."""
+    name = "test-lobe-torch"
+    host = True
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active):
+        import torch
+        c, k = self.config, self.config.exponent
+        self.batch_sizes = getattr(self, "batch_sizes", []) + [dr.width(u2)]
+        ux, uy = u2.x.torch(), u2.y.torch()
+        axis = torch.tensor(self._axis_tuple(), dtype=torch.float32)
+
+        def pdf(w):
+            cos_t = torch.clamp(w @ axis, min=0.0)
+            return c.uniform / (4 * math.pi) + (1 - c.uniform) * (k + 1) / (2 * math.pi) * cos_t ** k
+
+        pick_uniform = ux < c.uniform
+        u = torch.where(pick_uniform, ux / c.uniform, (ux - c.uniform) / (1 - c.uniform)).clamp(0, 1 - 1e-7)
+        # uniform sphere, as mi.warp.square_to_uniform_sphere: z from the second coordinate
+        z = 1 - 2 * uy
+        r = torch.sqrt(torch.clamp(1 - z * z, min=0))
+        phi_u = 2 * math.pi * u
+        w_uniform = torch.stack([r * torch.cos(phi_u), r * torch.sin(phi_u), z], dim=1)
+        phi = 2 * math.pi * uy
+        # power-cosine lobe in Mitsuba's Frame3f(axis) basis
+        frame = mi.Frame3f(self._axis())
+        s = torch.tensor(np.array(frame.s, dtype=np.float32).ravel())
+        t = torch.tensor(np.array(frame.t, dtype=np.float32).ravel())
+        cos_t = torch.pow(1 - u, 1 / (k + 1))
+        sin_t = torch.sqrt(torch.clamp(1 - cos_t * cos_t, min=0))
+        w_lobe = ((sin_t * torch.cos(phi))[:, None] * s + (sin_t * torch.sin(phi))[:, None] * t
+                  + cos_t[:, None] * axis)
+        wo = torch.where(pick_uniform[:, None], w_uniform, w_lobe)
+        wo = wo / torch.linalg.norm(wo, dim=1, keepdim=True)
+
+        def vec(x):
+            return torch.stack([x.x.torch(), x.y.torch(), x.z.torch()], dim=1)
+
+        to_mi = lambda x: mi.Float(x.contiguous().clone())  # noqa: E731  (own buffer, no aliasing)
+        return GuideVertex(alpha=dr.full(mi.Float, c.alpha, dr.width(u2)),
+                           wo=mi.Vector3f(to_mi(wo[:, 0]), to_mi(wo[:, 1]), to_mi(wo[:, 2])),
+                           pdf_wo=to_mi(pdf(wo)), pdf_bsdf=to_mi(pdf(vec(wo_bsdf))),
+                           pdf_nee=to_mi(pdf(vec(wo_nee))))

@@ -1,0 +1,179 @@
+"""The shared tracer: PT parity with native `path`, equal loops, unbiasedness, records, robustness."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from harness import scenes
+from harness.reference import render_native
+from harness.tracer import Tracer, TracerConfig, native_render
+from guides import LobeGuide, TorchLobeGuide
+from stats import assert_unbiased, pass_stats
+
+RES = 32
+
+
+@functools.lru_cache(maxsize=None)
+def scene(name, res=RES):
+    return scenes.load(name, res, res)[0]
+
+
+def passes(tracer, k, spp, seed0=100):
+    return np.stack([tracer.render_pass(spp, seed0 + i).image for i in range(k)]).astype(np.float64)
+
+
+@functools.lru_cache(maxsize=None)
+def native_passes(name, max_depth=7, k=16, spp=256):
+    s = scene(name)
+    return np.stack([native_render(s, max_depth, spp, seed=10_000 + i) for i in range(k)]).astype(np.float64)
+
+
+# ---- exact parity: same seeds, same random-number order -------------------------------------------
+@pytest.mark.parametrize("name", ["cornell-box", "cornell-glossy"])
+@pytest.mark.parametrize("execution", ["megakernel", "wavefront"])
+def test_pt_equals_native_path_with_same_seed(name, execution):
+    s = scene(name)
+    ref = native_render(s, 7, 8, seed=5)
+    ours = Tracer(s, TracerConfig(execution=execution)).render_pass(8, 5)
+    assert ours.stats["execution"] == execution
+    diff = np.abs(ours.image - ref)
+    assert diff.max() <= 1e-4 * (1 + np.abs(ref).max()), diff.max()
+    # and the comparison is not vacuous: a different seed differs
+    other = Tracer(s, TracerConfig(execution=execution)).render_pass(8, 6)
+    assert np.abs(other.image - ref).max() > 1e-2
+
+
+def test_guided_megakernel_equals_wavefront_and_host_guide():
+    s = scene("cornell-glossy")
+    mega = Tracer(s, TracerConfig(execution="megakernel"), LobeGuide()).render_pass(8, 3)
+    wave = Tracer(s, TracerConfig(execution="wavefront"), LobeGuide()).render_pass(8, 3)
+    host_guide = TorchLobeGuide()
+    host = Tracer(s, TracerConfig(), host_guide).render_pass(8, 3)
+    assert host.stats["execution"] == "wavefront"
+    assert np.abs(mega.image - wave.image).max() <= 1e-4 * (1 + np.abs(mega.image).max())
+    # torch and Dr.Jit round differently; a path may rarely take another branch, so compare in bulk
+    rel = np.abs(host.image - mega.image).sum() / np.abs(mega.image).sum()
+    assert rel < 1e-3, rel
+    pt = Tracer(s, TracerConfig()).render_pass(8, 3)
+    assert np.abs(pt.image - mega.image).sum() / np.abs(mega.image).sum() > 0.05  # guiding changed the samples
+    # host guides see compacted batches: only live lanes with a smooth BSDF, never the full wavefront
+    samples = RES * RES * 8
+    assert len(host_guide.batch_sizes) >= 2
+    assert all(0 < b < samples for b in host_guide.batch_sizes)
+
+
+# ---- unbiasedness against native references ----------------------------------------------------------
+@pytest.mark.parametrize("nee,rr", [(False, False), (True, False), (False, True)])
+def test_pt_unbiased_against_native(nee, rr):
+    s = scene("cornell-glossy")
+    cfg = TracerConfig(nee=nee, russian_roulette=rr, rr_depth=2)
+    assert_unbiased(passes(Tracer(s, cfg), 32, 32), native_passes("cornell-glossy"), label=f"nee={nee} rr={rr}")
+
+
+@pytest.mark.parametrize("nee", [True, False])
+def test_guided_mixture_unbiased(nee):
+    s = scene("cornell-glossy")
+    cfg = TracerConfig(nee=nee, russian_roulette=True, rr_depth=3)
+    assert_unbiased(passes(Tracer(s, cfg, LobeGuide(alpha=0.3)), 32, 32), native_passes("cornell-glossy"),
+                    label=f"guided nee={nee}")
+
+
+def test_host_guide_unbiased():
+    s = scene("cornell-box")
+    assert_unbiased(passes(Tracer(s, TracerConfig(), TorchLobeGuide(alpha=0.3)), 12, 32),
+                    native_passes("cornell-box"), label="torch guide")
+
+
+@pytest.mark.parametrize("events", [1, 3, 6])
+@pytest.mark.parametrize("nee,rr,guided", [(True, True, False), (False, False, False), (True, True, True),
+                                          (False, True, True)])
+def test_furnace_matches_analytic_value(events, nee, rr, guided):
+    """Depth mapping and zero bias: with k scattering events the furnace pixel is Le·Σ_{i<=k} ρ^i."""
+    s = scene("furnace", 16)
+    cfg = TracerConfig(max_scattering_events=events, nee=nee, russian_roulette=rr, rr_depth=1)
+    guide = LobeGuide(alpha=0.5) if guided else None
+    img = passes(Tracer(s, cfg, guide), 8, 16)
+    mean, se, _, _ = pass_stats(img, 4)
+    expected = scenes.furnace_expected(cfg.max_depth)
+    # within 3 standard errors (plus float32 rounding: without NEE and RR the furnace has no variance)
+    assert np.all(np.abs(mean - expected) < 3 * se + 1e-5 * expected), (mean, expected, se)
+    # one fewer event is measurably darker: the depth key is not off by one
+    assert expected - scenes.furnace_expected(cfg.max_depth - 1) > 4 * se.max() + 1e-5 * expected
+
+
+# ---- training records ----------------------------------------------------------------------------------
+def test_records_hold_incident_radiance_in_furnace():
+    """Li of a record at bounce k is the radiance arriving along wo: Le·Σ_{i=0}^{d-2-k} ρ^i (NEE off)."""
+    s = scene("furnace", 16)
+    d = 6
+    cfg = TracerConfig(max_scattering_events=d - 1, nee=False, russian_roulette=False)
+    res = Tracer(s, cfg).render_pass(16, 1, collect=True)
+    rec = res.records.numpy()
+    assert res.stats["execution"] == "wavefront"
+    bounce, Li = rec["bounce"], rec["Li"]
+    assert sorted(set(bounce.tolist())) == list(range(d - 1))  # no record where no bounce follows
+    for k in range(d - 1):
+        expected = scenes.furnace_expected(d - 1 - k)
+        got = Li[bounce == k].mean(axis=0)
+        assert np.allclose(got, expected, rtol=1e-4), (k, got, expected)  # every path sees the same walls
+    # mixture pdf = cosine pdf for PT; f·cos = ρ·cos/π; nothing divided by the pdf
+    cos = np.sum(rec["n"] * rec["wo"], axis=1)
+    assert np.allclose(rec["pdf"], cos / np.pi, rtol=1e-3, atol=1e-5)
+    assert np.allclose(rec["bsdf_cos"][:, 0], scenes.FURNACE_ALBEDO * cos / np.pi, rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("target", ["full", "indirect", "weighted"])
+def test_record_targets_with_nee_and_rr(target):
+    """With NEE on: 'full' keeps L_i unweighted, 'indirect' drops the next vertex's emission, 'weighted'
+    keeps it MIS-weighted; RR (from the first event) must not bias any of them."""
+    s = scene("furnace", 16)
+    d = 5
+    cfg = TracerConfig(max_scattering_events=d - 1, nee=True, russian_roulette=True, rr_depth=1,
+                       record_target=target)
+    records = Tracer(s, cfg, LobeGuide(alpha=0.5)).render_pass(64, 2, collect=True).records
+    assert records.counts["dropped_nonfinite"] == 0
+    rec = records.numpy()
+    bounce, Li = rec["bounce"], rec["Li"][:, 0]
+    for k in range(d - 2):
+        sel = Li[bounce == k]
+        mean, se = sel.mean(), sel.std(ddof=1) / np.sqrt(len(sel))
+        full = scenes.furnace_expected(d - 1 - k)
+        if target == "full":
+            assert abs(mean - full) < 4 * se, (k, mean, full, se)
+        elif target == "indirect":
+            assert abs(mean - (full - scenes.FURNACE_LE)) < 4 * se, (k, mean, full, se)
+        else:
+            assert full - scenes.FURNACE_LE + 4 * se < mean < full - 4 * se, (k, mean, full)
+
+
+# ---- robustness and bookkeeping ------------------------------------------------------------------------
+def test_nonfinite_guide_pdfs_are_counted_and_never_reach_the_image():
+    s = scene("cornell-box")
+    res = Tracer(s, TracerConfig(nee=True), LobeGuide(nan_every=7)).render_pass(8, 1)
+    assert np.all(np.isfinite(res.image))
+    assert res.stats["n_nonfinite"] > 0
+
+
+def test_same_seed_same_image_and_loop_stops_when_all_lanes_die():
+    s = scene("cornell-box")
+    t = Tracer(s, TracerConfig(max_scattering_events=-1, russian_roulette=True, execution="wavefront"))
+    a, b, c = t.render_pass(4, 9), t.render_pass(4, 9), t.render_pass(4, 10)
+    assert np.array_equal(a.image, b.image)
+    assert not np.array_equal(a.image, c.image)
+    lanes = a.stats["live_lanes"]
+    assert lanes[-1] == 0 and len(lanes) < 200
+    assert all(x >= y for x, y in zip(lanes, lanes[1:]))
+
+
+def test_megakernel_refuses_records_and_config_errors():
+    from methods.base import ConfigError
+    s = scene("cornell-box")
+    with pytest.raises(ConfigError, match="megakernel"):
+        Tracer(s, TracerConfig(execution="megakernel")).render_pass(4, 0, collect=True)
+    with pytest.raises(ConfigError, match="unknown key 'max_bounces'"):
+        TracerConfig.from_dict({"max_bounces": 6})
+    with pytest.raises(ConfigError, match="spp"):
+        Tracer(s).render_pass(0, 0)
+    assert TracerConfig(max_scattering_events=6).max_depth == 7
