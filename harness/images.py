@@ -37,7 +37,7 @@ def read_exr(path: str) -> tuple[np.ndarray, dict]:
     """(H, W, 3) float32 pixels (alpha dropped) and the metadata dict ({} when absent)."""
     import OpenEXR
     with OpenEXR.File(path) as f:
-        header = f.header()
+        meta = f.header().get(META_KEY)  # read before the file closes: the header dict is cleared then
         channels = f.channels()
         if "RGB" in channels:
             pixels = np.array(channels["RGB"].pixels, dtype=np.float32)
@@ -45,5 +45,4 @@ def read_exr(path: str) -> tuple[np.ndarray, dict]:
             pixels = np.array(channels["RGBA"].pixels, dtype=np.float32)
         else:
             pixels = np.stack([np.array(channels[c].pixels, dtype=np.float32) for c in "RGB"], axis=-1)
-    meta = header.get(META_KEY)
     return pixels[..., :3], (json.loads(meta) if isinstance(meta, str) else {})

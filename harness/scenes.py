@@ -161,13 +161,14 @@ def load(scene_spec: str, width: int | None = None, height: int | None = None):
         if desc["kind"] == "builtin":
             scene = mi.load_dict(desc["dict"])
         else:
-            resolver = mi.Thread.thread().file_resolver()
-            resolver.prepend(desc["folder"])
+            # Relative mesh/texture paths resolve against the file's folder; the resolver (which
+            # also locates Mitsuba's plugins) is restored afterwards.
+            saved = mi.FileResolver(mi.file_resolver())
+            mi.file_resolver().prepend(desc["folder"])
             try:
                 scene = mi.load_string(desc["xml"])
             finally:
-                resolver.clear()
-                resolver.append(os.getcwd())
+                mi.set_file_resolver(saved)
     except RuntimeError as exc:
         message = str(exc).strip().splitlines()[-1] if str(exc).strip() else repr(exc)
         raise UserError(f"Mitsuba cannot load scene '{scene_spec}': {message}") from None

@@ -160,8 +160,9 @@ def test_same_seed_same_image_and_loop_stops_when_all_lanes_die():
     s = scene("cornell-box")
     t = Tracer(s, TracerConfig(max_scattering_events=-1, russian_roulette=True, execution="wavefront"))
     a, b, c = t.render_pass(4, 9), t.render_pass(4, 9), t.render_pass(4, 10)
-    assert np.array_equal(a.image, b.image)
-    assert not np.array_equal(a.image, c.image)
+    # equal up to float rounding: the film's parallel scatter-adds sum in a varying order
+    assert np.allclose(a.image, b.image, rtol=1e-5, atol=1e-7)
+    assert np.abs(a.image - c.image).max() > 1e-2
     lanes = a.stats["live_lanes"]
     assert lanes[-1] == 0 and len(lanes) < 200
     assert all(x >= y for x, y in zip(lanes, lanes[1:]))

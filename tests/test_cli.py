@@ -1,0 +1,80 @@
+"""Bad input: one clear error line, non-zero exit, no traceback, nothing half-written."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run(*args, env=None, cwd=None):
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", "harness", *args], capture_output=True, text=True,
+                          cwd=cwd or ROOT, env=full_env, timeout=600)
+
+
+def assert_one_line_error(proc, needle):
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_missing_scene(tmp_path):
+    out = tmp_path / "refs"
+    proc = run("reference", str(tmp_path / "nope.xml"), "--out", str(out))
+    assert_one_line_error(proc, "nope.xml")
+    assert not out.exists()
+
+
+def test_unparsable_xml(tmp_path):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<scene version='3.0.0'><shape type='sphere'>")
+    assert_one_line_error(run("reference", str(bad), "--out", str(tmp_path / "r")), "cannot parse")
+
+
+def test_xml_without_sensor(tmp_path):
+    f = tmp_path / "nosensor.xml"
+    f.write_text("<scene version='3.0.0'><shape type='sphere'/></scene>")
+    assert_one_line_error(run("reference", str(f), "--out", str(tmp_path / "r")), "no <sensor>")
+
+
+def test_unknown_variant():
+    assert_one_line_error(run("bench", "tracer", env={"GUIDING_VARIANT": "fancy_rgb"}), "unknown variant 'fancy_rgb'")
+    assert_one_line_error(run("--variant", "scalar_rgb", "bench", "tracer"), "unknown variant 'scalar_rgb'")
+
+
+@pytest.mark.parametrize("args,needle", [(["--spp", "0"], "--spp must be positive"),
+                                         (["--spp", "-3"], "--spp must be positive"),
+                                         (["--width", "0"], "--width must be positive"),
+                                         (["--max-depth", "0"], "--max-depth")])
+def test_bad_numbers(args, needle):
+    assert_one_line_error(run("reference", "cornell-box", *args), needle)
+
+
+def test_missing_libllvm(tmp_path):
+    assert_one_line_error(run("bench", "tracer", env={"DRJIT_LIBLLVM_PATH": str(tmp_path / "libLLVM.so.19"),
+                                                       "GUIDING_VARIANT": "llvm_ad_rgb"}), "libLLVM")
+
+
+def test_unknown_config_key(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("name: x\nscenes: [cornell-box]\nsppp: 4\n")
+    assert_one_line_error(run("reproduce", str(cfg), "--out", str(tmp_path / "o")), "unknown key 'sppp'")
+    cfg.write_text("scenes: [cornell-box]\ntracer: {max_bounces: 3}\n")
+    assert_one_line_error(run("reproduce", str(cfg), "--out", str(tmp_path / "o")), "max_bounces")
+    assert not (tmp_path / "o").exists()
+
+
+def test_bench_json_last_line():
+    proc = run("bench", "tracer", "--scene", "cornell-box", "--width", "16", "--height", "16", "--spp", "4",
+               "--rounds", "2", "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert {"native_msps", "ours_msps", "ratio"} <= set(result)
+    assert result["native_msps"] > 0 and result["ours_msps"] > 0 and result["ratio"] > 0
