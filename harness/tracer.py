@@ -53,6 +53,8 @@ class TracerConfig:
     rr_depth: int = 5                   # RR starts once this many scattering events were sampled (Mitsuba's rr_depth)
     execution: str = "auto"             # auto | megakernel | wavefront (auto: megakernel unless a host guide or records)
     record_target: str = "weighted"     # what a record's Li holds of the next vertex's emission: weighted | full | indirect
+    compaction: str = "on"              # wavefront render passes: on | off (gather live lanes when few are left; measured to pay)
+    compact_below: float = 0.5          # with compaction on: compact when live lanes < this share of the wavefront
 
     def __post_init__(self):
         if self.max_scattering_events < -1:
@@ -63,6 +65,10 @@ class TracerConfig:
             raise ConfigError(f"rr_depth must be >= 1, got {self.rr_depth}")
         if self.execution not in ("auto", "megakernel", "wavefront"):
             raise ConfigError(f"execution must be auto, megakernel or wavefront, got '{self.execution}'")
+        if self.compaction not in ("off", "on"):
+            raise ConfigError(f"compaction must be 'off' or 'on', got '{self.compaction}'")
+        if not 0.0 < self.compact_below <= 1.0:
+            raise ConfigError(f"compact_below must be in (0, 1], got {self.compact_below}")
         if self.record_target not in ("weighted", "full", "indirect"):
             raise ConfigError(f"record_target must be weighted, full or indirect, got '{self.record_target}'")
 
@@ -199,6 +205,8 @@ class Tracer:
         return state
 
     def _wavefront(self, state, sampler, collect):
+        if self.config.compaction == "on" and not collect:
+            return self._wavefront_compacted(state, sampler)
         bounces, lanes = [], []
         stats = {"bounces": 0}
         bounce = 0
@@ -216,6 +224,49 @@ class Tracer:
         stats.update(bounces=bounce, live_lanes=[int(x) for x in lanes])
         records = self._finish_records(bounces) if collect else None
         return state, records, stats
+
+    def _wavefront_compacted(self, state, sampler):
+        """Wavefront that gathers the live lanes into a narrower wavefront once few are left.
+
+        ``mi.Sampler`` state cannot be gathered, so path sampling here draws from per-lane PCG32
+        streams keyed by the sample index and salted by the pass seed (never the sampler's own TEA
+        seeding, which would replay its stream: tracer.md pitfall 6). The estimate is therefore
+        statistically equal to, not bit-equal with, the uncompacted one (tested). Training passes
+        never compact: their records index per-bounce arrays by lane.
+        """
+        n = dr.width(state.active)
+        salt = sampler.next_1d()  # one draw of the seeded sampler decorrelates passes
+        dr.eval(salt)
+        index = dr.arange(mi.UInt32, n)
+        rng = LaneRNG(index, salt)
+        L_out, valid_out, bad_out = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n)
+        lanes, bounce, compactions = [], 0, 0
+        while True:
+            state, _ = self._bounce(state, rng, coherent=bounce == 0)
+            dr.schedule(state, rng)
+            dr.eval()
+            live = int(dr.count(state.active)[0])
+            lanes.append(live)
+            bounce += 1
+            width = dr.width(state.active)
+            if live == 0 or live < self.config.compact_below * width:
+                # finished lanes hand their radiance to the full-size outputs, the rest move down
+                done = dr.compress(~state.active)
+                target = dr.gather(mi.UInt32, index, done)
+                dr.scatter(L_out, dr.gather(mi.Spectrum, state.L, done), target)
+                dr.scatter(valid_out, dr.gather(mi.Bool, state.valid_ray, done), target)
+                dr.scatter(bad_out, dr.gather(mi.UInt32, state.n_bad, done), target)
+                if live == 0:
+                    break
+                keep = dr.compress(state.active)
+                state = dr.gather(PathState, state, keep)
+                rng = rng.gather(keep)
+                index = dr.gather(mi.UInt32, index, keep)
+                dr.eval(state, rng, index, L_out, valid_out, bad_out)
+                compactions += 1
+        final = dr.zeros(PathState, n)
+        final.L, final.valid_ray, final.n_bad = L_out, valid_out, bad_out
+        return final, None, {"bounces": bounce, "live_lanes": lanes, "compactions": compactions}
 
     # ------------------------------------------------------------------------------------------
     # The bounce body shared by both loops
@@ -435,6 +486,30 @@ class Tracer:
         rec.size = size
         counts["kept"] = size
         return rec
+
+
+class LaneRNG:
+    """Per-lane PCG32 streams with the sampler interface the bounce body uses (``next_1d``/``next_2d``).
+
+    Stream of lane i is selected by its sample index, its start state by the pass's salt, so lanes
+    stay independent after gathers and passes with different seeds differ."""
+
+    def __init__(self, index, salt, rng=None):
+        if rng is None:
+            seed = mi.UInt64(dr.reinterpret_array(mi.UInt32, salt)) * 0x9E3779B97F4A7C15
+            rng = mi.PCG32(dr.width(index), initstate=seed, initseq=mi.UInt64(index))
+        self.rng = rng
+
+    def next_1d(self):
+        return self.rng.next_float32()
+
+    def next_2d(self):
+        return mi.Point2f(self.rng.next_float32(), self.rng.next_float32())
+
+    def gather(self, idx):
+        return LaneRNG(None, None, dr.gather(mi.PCG32, self.rng, idx))
+
+    DRJIT_STRUCT = {"rng": mi.PCG32}
 
 
 def _concat(chunks):

@@ -36,21 +36,21 @@ def native_passes(name, max_depth=7, k=16, spp=256):
 def test_pt_equals_native_path_with_same_seed(name, execution):
     s = scene(name)
     ref = native_render(s, 7, 8, seed=5)
-    ours = Tracer(s, TracerConfig(execution=execution)).render_pass(8, 5)
+    ours = Tracer(s, TracerConfig(execution=execution, compaction="off")).render_pass(8, 5)
     assert ours.stats["execution"] == execution
     diff = np.abs(ours.image - ref)
     assert diff.max() <= 1e-4 * (1 + np.abs(ref).max()), diff.max()
     # and the comparison is not vacuous: a different seed differs
-    other = Tracer(s, TracerConfig(execution=execution)).render_pass(8, 6)
+    other = Tracer(s, TracerConfig(execution=execution, compaction="off")).render_pass(8, 6)
     assert np.abs(other.image - ref).max() > 1e-2
 
 
 def test_guided_megakernel_equals_wavefront_and_host_guide():
     s = scene("cornell-glossy")
     mega = Tracer(s, TracerConfig(execution="megakernel"), LobeGuide()).render_pass(8, 3)
-    wave = Tracer(s, TracerConfig(execution="wavefront"), LobeGuide()).render_pass(8, 3)
+    wave = Tracer(s, TracerConfig(execution="wavefront", compaction="off"), LobeGuide()).render_pass(8, 3)
     host_guide = TorchLobeGuide()
-    host = Tracer(s, TracerConfig(), host_guide).render_pass(8, 3)
+    host = Tracer(s, TracerConfig(compaction="off"), host_guide).render_pass(8, 3)
     assert host.stats["execution"] == "wavefront"
     assert np.abs(mega.image - wave.image).max() <= 1e-4 * (1 + np.abs(mega.image).max())
     # torch and Dr.Jit round differently; a path may rarely take another branch, so compare in bulk
@@ -78,6 +78,16 @@ def test_guided_mixture_unbiased(nee):
     cfg = TracerConfig(nee=nee, russian_roulette=True, rr_depth=3)
     assert_unbiased(passes(Tracer(s, cfg, LobeGuide(alpha=0.3)), 32, 32), native_passes("cornell-glossy"),
                     label=f"guided nee={nee}")
+
+
+@pytest.mark.parametrize("name", ["cornell-glossy", "cornell-box"])
+def test_compacted_wavefront_unbiased(name):
+    """Compaction switches to per-lane PCG32 streams: a different image, the same expectation."""
+    s = scene(name)
+    t = Tracer(s, TracerConfig(execution="wavefront", compaction="on", compact_below=0.8, rr_depth=2))
+    first = t.render_pass(32, 1)
+    assert first.stats["compactions"] > 0
+    assert_unbiased(passes(t, 32, 32), native_passes(name), label=f"compacted {name}")
 
 
 def test_host_guide_unbiased():
