@@ -20,6 +20,8 @@ One bounce body (:meth:`Tracer._bounce`), two ways to run it:
 
 Both draw the sampler's dimensions in the same order and, with equal seeds and guide state, give the
 same image up to float noise (tested). With PT they also reproduce native ``path`` with equal seeds.
+Wavefront render passes compact dead lanes by default (``compaction``), which switches path sampling
+to per-lane PCG32 streams: same expectation, different noise (see ``_wavefront_compacted``).
 
 Output goes through the sensor's film (``ImageBlock.put`` with the scene's reconstruction filter),
 using the camera-ray and splatting helpers of Mitsuba's own Python integrators.

@@ -188,3 +188,14 @@ def test_megakernel_refuses_records_and_config_errors():
     with pytest.raises(ConfigError, match="spp"):
         Tracer(s).render_pass(0, 0)
     assert TracerConfig(max_scattering_events=6).max_depth == 7
+
+
+def test_textured_external_scene_matches_native(tmp_path):
+    """A Mitsuba XML from a folder outside the repo (OBJ mesh, bitmap textures, relative paths)."""
+    path = scenes.write_textured_scene(str(tmp_path / "ext"), texture_res=32)
+    s, desc = scenes.load(path, 40, 24)
+    assert desc["kind"] == "file" and tuple(s.sensors()[0].film().crop_size()) == (40, 24)
+    ref = native_render(s, 7, 8, seed=2)
+    ours = Tracer(s, TracerConfig(execution="megakernel")).render_pass(8, 2)
+    assert ref.mean() > 0.01
+    assert np.abs(ours.image - ref).max() <= 1e-4 * (1 + np.abs(ref).max())
