@@ -423,11 +423,18 @@ class Tracer:
     # ------------------------------------------------------------------------------------------
     # Training records
     # ------------------------------------------------------------------------------------------
+    def _record_fields(self) -> set:
+        """Fields the guide asked for (a guide that declares none gets all of them)."""
+        return set(self.guide.record_fields) or set(RECORD_FIELDS)
+
     def _compress_records(self, out):
-        """Keep this bounce's per-lane contributions (full width) and its records (compacted)."""
+        """Keep this bounce's per-lane contributions (full width) and its records (compacted).
+
+        Only the asked-for vertex fields are gathered; pdf and beta_next are always needed (Li, checks)."""
         idx = dr.compress(out["record"])
         fields = {"lane": idx}
-        for name in ("p", "n", "wi", "wo", "pdf", "bsdf_cos", "beta_next"):
+        wanted = self._record_fields() & {"p", "n", "wi", "wo", "bsdf_cos"} | {"pdf", "beta_next"}
+        for name in sorted(wanted):
             x = out[name]
             fields[name] = dr.gather(type(x), x, idx)
         contrib = {k: out[k] for k in ("emitted", "emitted_raw", "nee")}
@@ -443,7 +450,7 @@ class Tracer:
         Suffix sums are built back to front, so nothing is subtracted (no cancellation).
         """
         target = self.config.record_target
-        wanted = set(self.guide.record_fields) or set(RECORD_FIELDS)  # no declaration: everything
+        wanted = self._record_fields()
         n_bounces = len(bounces)
         zero = mi.Spectrum(0.0)
         suffix = [zero] * (n_bounces + 2)  # suffix[j] = sum_{i >= j} (E_i + NEE_i)
@@ -472,7 +479,7 @@ class Tracer:
             counts["dropped_zero_pdf"] += int(dr.count(dr.isfinite(f["pdf"]) & (f["pdf"] <= 0))[0])
             sel = dr.compress(keep)
             values = {"Li": Li, "bounce": dr.full(mi.UInt32, k, dr.width(f["lane"])), "sample_index": f["lane"],
-                      **{name: f[name] for name in ("p", "n", "wi", "wo", "pdf", "bsdf_cos")}}
+                      **{name: f[name] for name in wanted & f.keys()}}
             for name in parts:
                 x = values[name]
                 parts[name].append(dr.gather(type(x), x, sel))

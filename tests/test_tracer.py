@@ -65,17 +65,19 @@ def test_guided_megakernel_equals_wavefront_and_host_guide():
 
 
 # ---- unbiasedness against native references ----------------------------------------------------------
-@pytest.mark.parametrize("nee,rr", [(False, False), (True, False), (False, True)])
-def test_pt_unbiased_against_native(nee, rr):
-    s = scene("cornell-glossy")
-    cfg = TracerConfig(nee=nee, russian_roulette=rr, rr_depth=2)
-    assert_unbiased(passes(Tracer(s, cfg), 32, 32), native_passes("cornell-glossy"), label=f"nee={nee} rr={rr}")
+@pytest.mark.parametrize("name", ["cornell-box", "cornell-glossy"])
+@pytest.mark.parametrize("nee,rr,mis", [(False, False, "power"), (True, False, "power"), (False, True, "power"),
+                                        (True, True, "balance")])
+def test_pt_unbiased_against_native(name, nee, rr, mis):
+    s = scene(name)
+    cfg = TracerConfig(nee=nee, russian_roulette=rr, rr_depth=2, mis=mis)
+    assert_unbiased(passes(Tracer(s, cfg), 32, 32), native_passes(name), label=f"{name} nee={nee} rr={rr} {mis}")
 
 
-@pytest.mark.parametrize("nee", [True, False])
-def test_guided_mixture_unbiased(nee):
+@pytest.mark.parametrize("nee,mis", [(True, "power"), (False, "power"), (True, "balance")])
+def test_guided_mixture_unbiased(nee, mis):
     s = scene("cornell-glossy")
-    cfg = TracerConfig(nee=nee, russian_roulette=True, rr_depth=3)
+    cfg = TracerConfig(nee=nee, russian_roulette=True, rr_depth=3, mis=mis)
     assert_unbiased(passes(Tracer(s, cfg, LobeGuide(alpha=0.3)), 32, 32), native_passes("cornell-glossy"),
                     label=f"guided nee={nee}")
 
@@ -199,3 +201,11 @@ def test_textured_external_scene_matches_native(tmp_path):
     ours = Tracer(s, TracerConfig(execution="megakernel")).render_pass(8, 2)
     assert ref.mean() > 0.01
     assert np.abs(ours.image - ref).max() <= 1e-4 * (1 + np.abs(ref).max())
+
+
+def test_records_carry_only_the_fields_a_guide_asks_for():
+    class Few(LobeGuide):
+        record_fields = frozenset({"p", "wo", "Li"})
+    rec = Tracer(scene("cornell-box"), TracerConfig(), Few()).render_pass(4, 0, collect=True).records
+    assert rec.size > 0 and rec.p is not None and rec.wo is not None and rec.Li is not None
+    assert rec.n is None and rec.wi is None and rec.bsdf_cos is None and rec.pdf is None
