@@ -193,7 +193,8 @@ class Tracer:
         n = dr.width(ray.o)
         return PathState(
             ray=ray, beta=mi.Spectrum(1.0), eta=mi.Float(1.0), depth=mi.UInt32(0), L=mi.Spectrum(0.0),
-            valid_ray=mi.Bool(False), prev_it=dr.zeros(mi.Interaction3f), prev_pdf=mi.Float(1.0),
+            # as path.cpp: with an environment emitter every camera ray counts (misses see it)
+            valid_ray=mi.Bool(self.scene.environment() is not None), prev_it=dr.zeros(mi.Interaction3f), prev_pdf=mi.Float(1.0),
             prev_delta=mi.Bool(True), active=dr.full(mi.Bool, self.max_depth > 0, n), n_bad=mi.UInt32(0))
 
     def _megakernel(self, state, sampler):

@@ -209,3 +209,20 @@ def test_records_carry_only_the_fields_a_guide_asks_for():
     rec = Tracer(scene("cornell-box"), TracerConfig(), Few()).render_pass(4, 0, collect=True).records
     assert rec.size > 0 and rec.p is not None and rec.wo is not None and rec.Li is not None
     assert rec.n is None and rec.wi is None and rec.bsdf_cos is None and rec.pdf is None
+
+
+@pytest.mark.parametrize("execution", ["megakernel", "wavefront"])
+def test_directly_visible_environment_matches_native(tmp_path, execution):
+    """Camera rays that miss everything must see the environment (valid_ray starts true with one)."""
+    (tmp_path / "env.xml").write_text("""<scene version="3.0.0">
+  <sensor type="perspective"><float name="fov" value="60"/>
+    <transform name="to_world"><lookat origin="0,0,4" target="0,0,0" up="0,1,0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="24"/><integer name="height" value="24"/></film></sensor>
+  <emitter type="constant"><rgb name="radiance" value="0.8, 0.6, 0.4"/></emitter>
+  <shape type="sphere"><bsdf type="diffuse"/></shape>
+</scene>""")
+    s, _ = scenes.load(str(tmp_path / "env.xml"))
+    ref = native_render(s, 7, 8, seed=4)
+    ours = Tracer(s, TracerConfig(execution=execution, compaction="off")).render_pass(8, 4)
+    assert abs(ref[0, 0, 0] - 0.8) < 1e-3  # a corner pixel sees only the environment
+    assert np.abs(ours.image - ref).max() <= 1e-4
