@@ -70,6 +70,24 @@ def ensure_libllvm() -> str:
     return path
 
 
+def physical_memory() -> int:
+    """Bytes of RAM on this machine (0 if unknown)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def check_memory(n_paths: int, bytes_per_path: int, width: int, height: int, what: str) -> None:
+    """Refuse, before any work, a pass whose path state and film cannot fit in memory."""
+    need = n_paths * bytes_per_path + width * height * 5 * 4 * 3  # film, block and developed image
+    have = physical_memory()
+    if have and need > 0.8 * have:
+        raise UserError(f"{what}: {width}x{height} with {n_paths // max(width * height, 1)} spp per pass needs about "
+                        f"{need / 2**30:.1f} GiB, more than 80% of this machine's {have / 2**30:.1f} GiB; "
+                        "lower the resolution or the spp per pass")
+
+
 def cuda_available() -> bool:
     """True when the CUDA driver loads and reports at least one device (no Mitsuba import needed)."""
     try:

@@ -66,3 +66,36 @@ def bench_tracer(args) -> int:
     if args.json:
         print(json.dumps(result))
     return 0
+
+
+def bench_scenes(args) -> int:
+    """Cost and difficulty of the built-in suite: native path time for ``spp`` at the default
+    resolution (after a 1-spp warm-up that compiles the kernel), and PT relMSE at ``spp`` against a
+    cached native reference."""
+    from harness import backend, metrics, reference, scenes
+    from harness.tracer import Tracer, TracerConfig, native_render
+    rows = []
+    for name in scenes.BUILTIN:
+        scene, desc = scenes.load(name, scale=args.scale)
+        w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+        native_render(scene, args.max_depth, 1, seed=0)
+        seconds = _timed(lambda: native_render(scene, args.max_depth, args.spp, seed=1))[0]
+        ref, meta, _ = reference.get_reference(name, max_depth=args.max_depth, spp=args.reference_spp,
+                                               scene=scene, desc=desc, progress=False)
+        events = -1 if args.max_depth == -1 else args.max_depth - 1
+        image = Tracer(scene, TracerConfig(max_scattering_events=events)).render_pass(args.spp, 7).image
+        m = metrics.image_metrics(image, ref)
+        rows.append({"scene": name, "width": w, "height": h, "native_seconds": round(seconds, 3),
+                     "native_msps": round(w * h * args.spp / seconds / 1e6, 3), "pt_relmse": m["relmse"],
+                     "ref_spp": meta["spp"], "status": m["status"]})
+    prov = backend.provenance()
+    print(f"built-in scenes, {args.spp} spp, max_depth {args.max_depth}, {prov['variant']}, {prov['cpu_count']} cores")
+    print("| scene | resolution | native path s | Msamples/s | PT relMSE |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['scene']} | {r['width']}x{r['height']} | {r['native_seconds']:.2f} | {r['native_msps']:.2f} | "
+              f"{r['pt_relmse']:.4g} |")
+    print(metrics.DEFINITION.replace("mean of R runs", f"one run, reference {args.reference_spp} spp"))
+    if args.json:
+        print(json.dumps({"rows": rows, "variant": prov["variant"], "spp": args.spp}))
+    return 0

@@ -50,8 +50,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Mitsuba convention: scattering events + 1 (default 7 = 6 events)")
     ref.add_argument("--out", help="reference folder (default results/references)")
 
+    sc = sub.add_parser("scene", help="print a scene's features (lobes, emitters, bounds, NEE)")
+    sc.add_argument("scene", help="built-in scene name or path to a Mitsuba 3 XML file")
+    sc.add_argument("--json", action="store_true")
+
     bench = sub.add_parser("bench", help="benchmarks")
     bsub = bench.add_subparsers(dest="bench", required=True, parser_class=_Parser)
+    bs = bsub.add_parser("scenes", help="native path time and PT relMSE at 64 spp for every built-in scene")
+    bs.add_argument("--spp", type=_positive("--spp"), default=64)
+    bs.add_argument("--reference-spp", type=_positive("--reference-spp"), default=2048)
+    bs.add_argument("--max-depth", type=_max_depth, default=7)
+    bs.add_argument("--scale", type=float, default=1.0, help="multiplies the default resolutions")
+    bs.add_argument("--json", action="store_true", help="last line: one JSON object")
     bt = bsub.add_parser("tracer", help="native path vs our PT, interleaved in one process")
     bt.add_argument("--scene", default="cornell-box")
     bt.add_argument("--width", type=_positive("--width"), default=320)
@@ -76,6 +86,11 @@ def main(argv=None) -> int:
         backend.init(args.variant)
         if args.command == "reference":
             return _reference(args)
+        if args.command == "scene":
+            return _scene(args)
+        if args.command == "bench" and args.bench == "scenes":
+            from harness.bench import bench_scenes
+            return bench_scenes(args)
         if args.command == "bench" and args.bench == "tracer":
             from harness.bench import bench_tracer
             return bench_tracer(args)
@@ -103,4 +118,16 @@ def _reference(args) -> int:
     path = reference.reference_path(desc["name"], meta["width"], meta["height"], meta["max_depth"],
                                     args.out or reference.DEFAULT_DIR)
     print(f"{status}: {path} ({meta['width']}x{meta['height']}, max_depth {meta['max_depth']}, {meta['spp']} spp)")
+    return 0
+
+
+def _scene(args) -> int:
+    import json
+    from harness import analysis, scenes
+    scene, desc = scenes.load(args.scene)
+    report = analysis.analyze(scene)
+    w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+    print(report.to_text(f"{desc['name']} ({desc['kind']}, {w}x{h})"))
+    if args.json:
+        print(json.dumps(report.to_dict()))
     return 0

@@ -73,6 +73,8 @@ def render_native(scene, max_depth: int, spp: int, progress: bool = True, label:
     mi = backend.init()
     from tqdm import tqdm
     integrator = mi.load_dict({"type": "path", "max_depth": max_depth})
+    w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+    backend.check_memory(w * h * min(PASS_SPP, spp), 128, w, h, label)
     passes = []
     remaining = spp
     while remaining > 0:

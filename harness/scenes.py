@@ -1,90 +1,29 @@
 """Scenes by name or by path: the built-in ones, authored here as Mitsuba dicts, and any Mitsuba 3 XML file.
 
 Every scene is loaded with the experiment's resolution and sampler; the integrator in a file is
-ignored (ours replaces it). :func:`scene_key` is the content hash that keys cached references.
+ignored (ours replaces it). :func:`describe` computes the content hash that keys cached references.
 
-Built-in scenes (their README entries are in ``scenes/README.md``):
-
-* ``cornell-box``: Mitsuba's Cornell box, diffuse, mostly direct light (the easy case).
-* ``cornell-glossy``: the same room with a rough conductor, rough plastic, a smooth glass sphere and a
-  mirror (glossy and delta lobes: product sampling and the delta paths are exercised).
-* ``furnace``: the camera inside a closed box whose walls all emit ``Le`` and reflect diffusely with
-  albedo ``rho``: every pixel's expected value is ``Le * (1 - rho**d) / (1 - rho)`` for Mitsuba
-  ``max_depth = d`` (:func:`furnace_expected`), an analytic answer for bias tests.
+The built-in scenes live in the ``scenes`` package (one builder per scene, README in ``scenes/``);
+``scale`` multiplies their default resolution.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import sys
 import xml.etree.ElementTree as ET
 
 from harness.backend import UserError, init
 
-FURNACE_LE = 0.5
-FURNACE_ALBEDO = 0.6
+import scenes as builtin_scenes
+from scenes import furnace as _furnace
+
+BUILTIN = builtin_scenes.BUILTIN
+FURNACE_LE = _furnace.LE
+FURNACE_ALBEDO = _furnace.ALBEDO
+furnace_expected = _furnace.expected
 MAX_PIXELS = 16384 * 16384
-
-
-def _transform(mi, *ops):
-    t = mi.ScalarTransform4f()
-    for op, args in ops:
-        t = t @ getattr(mi.ScalarTransform4f, op)(*args)
-    return t
-
-
-def _sensor(base: dict, width: int, height: int, rfilter: str | None = None) -> dict:
-    sensor = dict(base)
-    film = dict(sensor["film"])
-    film.update(width=width, height=height)
-    if rfilter:
-        film["rfilter"] = {"type": rfilter}
-    sensor["film"] = film
-    sensor["sampler"] = {"type": "independent", "sample_count": 16}
-    return sensor
-
-
-def cornell_box(mi, width=128, height=128) -> dict:
-    d = mi.cornell_box()
-    d.pop("integrator")
-    d["sensor"] = _sensor(d["sensor"], width, height)
-    return d
-
-
-def cornell_glossy(mi, width=128, height=128) -> dict:
-    d = cornell_box(mi, width, height)
-    d["large-box"]["bsdf"] = {"type": "roughconductor", "material": "Au", "distribution": "ggx", "alpha": 0.15}
-    d["small-box"]["bsdf"] = {"type": "roughplastic", "distribution": "ggx", "alpha": 0.3,
-                              "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.3, 0.7]}}
-    d["back"]["bsdf"] = {"type": "roughconductor", "material": "Al", "distribution": "beckmann", "alpha": 0.05}
-    d["glass-sphere"] = {"type": "sphere", "center": [0.45, 0.15, 0.35], "radius": 0.2,
-                         "bsdf": {"type": "dielectric", "int_ior": 1.5}}
-    d["mirror-sphere"] = {"type": "sphere", "center": [-0.55, 0.5, 0.3], "radius": 0.15,
-                          "bsdf": {"type": "conductor", "material": "none"}}
-    d["plastic-sphere"] = {"type": "sphere", "center": [-0.1, -0.8, 0.55], "radius": 0.18,
-                           "bsdf": {"type": "plastic", "diffuse_reflectance": {"type": "rgb", "value": [0.8, 0.2, 0.1]}}}
-    return d
-
-
-def furnace(mi, width=32, height=32) -> dict:
-    wall = {"type": "diffuse", "reflectance": {"type": "rgb", "value": FURNACE_ALBEDO}}
-    d = {"type": "scene",
-         "sensor": {"type": "perspective", "fov": 70,
-                    "to_world": mi.ScalarTransform4f().look_at(origin=[0.1, 0.2, 0.3], target=[0, 0, -1], up=[0, 1, 0]),
-                    "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgb",
-                             "rfilter": {"type": "gaussian"}},
-                    "sampler": {"type": "independent", "sample_count": 16}},
-         "box": {"type": "cube", "flip_normals": True, "bsdf": wall,
-                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": FURNACE_LE}}}}
-    return d
-
-
-BUILTIN = {"cornell-box": cornell_box, "cornell-glossy": cornell_glossy, "furnace": furnace}
-
-
-def furnace_expected(max_depth: int, le: float = FURNACE_LE, rho: float = FURNACE_ALBEDO) -> float:
-    """Expected pixel value of the furnace at Mitsuba ``max_depth`` (emission seen at depths 1..d)."""
-    return le * (1.0 - rho ** max_depth) / (1.0 - rho)
 
 
 def _check_resolution(width, height):
@@ -95,13 +34,18 @@ def _check_resolution(width, height):
         raise UserError(f"resolution {width}x{height} is too large")
 
 
-def describe(scene_spec: str, width: int | None = None, height: int | None = None) -> dict:
+def describe(scene_spec: str, width: int | None = None, height: int | None = None, scale: float = 1.0) -> dict:
     """What to load: a built-in dict or XML text with overrides applied, and its content key."""
     _check_resolution(width, height)
+    if not scale > 0:
+        raise UserError(f"scale must be positive, got {scale}")
     if scene_spec in BUILTIN:
         mi = init()
-        kwargs = {k: v for k, v in (("width", width), ("height", height)) if v}
-        d = BUILTIN[scene_spec](mi, **kwargs)
+        entry = BUILTIN[scene_spec]
+        width = width or max(1, round(entry.width * scale))
+        height = height or max(1, round(entry.height * scale))
+        _check_resolution(width, height)
+        d = entry.build(mi, width, height)
         digest = hashlib.sha256(repr(sorted(_plain(d).items())).encode()).hexdigest()
         return {"kind": "builtin", "name": scene_spec, "dict": d, "key": digest}
     path = os.path.abspath(scene_spec)
@@ -153,10 +97,10 @@ def _plain(d):
     return json.loads(json.dumps(out, sort_keys=True, default=str))
 
 
-def load(scene_spec: str, width: int | None = None, height: int | None = None):
+def load(scene_spec: str, width: int | None = None, height: int | None = None, scale: float = 1.0):
     """Load a scene by built-in name or XML path; returns (mi.Scene, description dict)."""
     mi = init()
-    desc = describe(scene_spec, width, height)
+    desc = describe(scene_spec, width, height, scale)
     try:
         if desc["kind"] == "builtin":
             scene = mi.load_dict(desc["dict"])
@@ -174,6 +118,8 @@ def load(scene_spec: str, width: int | None = None, height: int | None = None):
         raise UserError(f"Mitsuba cannot load scene '{scene_spec}': {message}") from None
     if not scene.sensors():
         raise UserError(f"scene '{scene_spec}' has no sensor")
+    if not scene.emitters():
+        print(f"warning: scene '{desc['name']}' has no emitter: the image will be black", file=sys.stderr)
     return scene, desc
 
 

@@ -43,6 +43,9 @@ import drjit as dr  # noqa: E402  (after the variant is set)
 from mitsuba.python.ad.integrators.common import ADIntegrator  # noqa: E402
 
 UNBOUNDED = 0xFFFFFFFF
+# Path-state bytes per lane, rounded up from tracer.md §4 (wavefront 220-500 B, records extra), used
+# to refuse passes that cannot fit in memory before any work starts.
+BYTES_PER_PATH = {"megakernel": 128, "wavefront": 600, "wavefront+records": 2000}
 
 
 @dataclass(frozen=True)
@@ -135,12 +138,25 @@ class Tracer:
         self.scene = scene
         self.config = config or TracerConfig()
         self.guide = guide or PathTracing()
-        self.guided = not self.guide.bsdf_only
+        from harness.analysis import analyze
+        self.analysis = analyze(scene)
+        # Skip what the scene does not need: no guide where no lobe is smooth, no NEE without emitters,
+        # no product inputs for methods that take them optionally when every surface is diffuse.
+        self.guided = not self.guide.bsdf_only and self.analysis.has_smooth
+        self.nee = self.config.nee and self.analysis.nee_possible
+        mode = self.guide.product_inputs
+        if mode not in ("none", "optional", "required"):
+            raise ConfigError(f"{type(self.guide).__name__}.product_inputs must be none, optional or required")
+        self.product = self.guided and (mode == "required" or (mode == "optional" and not self.analysis.diffuse_only))
         depth = self.config.max_depth
         self.max_depth = UNBOUNDED if depth < 0 else depth
-        self.nee = self.config.nee and len(scene.emitters()) > 0
         self.power = self.config.mis == "power"
-        self.guide.prepare(scene)
+        self.guide.prepare(scene, self.analysis)
+
+    def effective(self) -> dict:
+        """The settings actually in force after scene analysis (stored beside every result)."""
+        return {**tracer_config_dict(self.config), "nee_effective": self.nee, "guided": self.guided,
+                "product_inputs": self.product, "scene_features": self.analysis.summary()}
 
     # ------------------------------------------------------------------------------------------
     # Public API
@@ -161,6 +177,8 @@ class Tracer:
         mode = self.execution(collect)
         sensor = self.scene.sensors()[0]
         film = sensor.film()
+        w, h = (int(v) for v in film.crop_size())
+        backend.check_memory(w * h * spp, BYTES_PER_PATH[mode + ("+records" if collect else "")], w, h, "render pass")
         t0 = time.perf_counter()
         with dr.suspend_grad():
             sampler, spp = ADIntegrator.prepare(None, sensor=sensor, seed=seed, spp=spp, aovs=[])
@@ -320,7 +338,8 @@ class Tracer:
         # ---- Guided one-sample mixture (skipped entirely for PT) -----------------------------------------
         if self.guided:
             u_select = sampler.next_1d()
-            query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi))
+            query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
+                          roughness=bsdf.eval_attribute_1("alpha", si, guided) if self.product else None)
             wo_em = si.to_world(wo_em_local) if self.nee else dr.zeros(mi.Vector3f)
             g = self._guide_vertex(query, s2, wo, wo_em, guided, (si, bs, bsdf_weight, f_em, pdf_em_bsdf, u_select))
             # A non-finite guide output is counted; alpha falls back to 1 (BSDF sampling) and a bad
@@ -411,7 +430,8 @@ class Tracer:
         if m == 0:
             return out
         take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
-        q = Query(p=take(query.p), n=take(query.n), wi=take(query.wi))
+        q = Query(p=take(query.p), n=take(query.n), wi=take(query.wi),
+                  roughness=None if query.roughness is None else take(query.roughness))
         g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m))
         for name in ("alpha", "wo", "pdf_wo", "pdf_bsdf", "pdf_nee"):
             value = getattr(g, name)

@@ -41,6 +41,7 @@ class Query:
     p: Any   # mi.Point3f: vertex position
     n: Any   # mi.Vector3f: shading normal
     wi: Any  # mi.Vector3f: unit direction towards the previous vertex (Mitsuba's si.wi, in world space)
+    roughness: Any = None  # mi.Float: the BSDF's "alpha" (0 where it has none); only for product_inputs
 
 
 @dataclass
@@ -113,6 +114,9 @@ class Guide:
     host: ClassVar[bool] = False
     #: Record fields the guide learns from; empty means the method needs no training passes.
     record_fields: ClassVar[frozenset] = frozenset()
+    #: BSDF inputs in the query (roughness): "none", "optional" (skipped on diffuse-only scenes, the
+    #: choice is recorded with the results) or "required".
+    product_inputs: ClassVar[str] = "none"
 
     def __init__(self, config=None, **overrides):
         if config is None:
@@ -125,8 +129,9 @@ class Guide:
             raise ConfigError(f"{type(self).__name__} asks for unknown record fields {sorted(unknown)}")
 
     # ---- called by the tracer ------------------------------------------------------------------
-    def prepare(self, scene) -> None:
-        """Called once before the first pass (e.g. to read the scene bounds)."""
+    def prepare(self, scene, analysis=None) -> None:
+        """Called once before the first pass with the scene and its ``harness.analysis.SceneReport``
+        (bounds, lobes, emitters), e.g. to set up a spatial structure over the scene bounds."""
 
     def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active) -> GuideVertex:
         """All guide quantities of one vertex batch. The default composes the three methods below;

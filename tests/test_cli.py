@@ -78,3 +78,26 @@ def test_bench_json_last_line():
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert {"native_msps", "ours_msps", "ratio"} <= set(result)
     assert result["native_msps"] > 0 and result["ours_msps"] > 0 and result["ratio"] > 0
+
+
+def test_missing_mesh_referenced_by_xml(tmp_path):
+    f = tmp_path / "mesh.xml"
+    f.write_text("""<scene version="3.0.0"><sensor type="perspective"><film type="hdrfilm"/></sensor>
+      <shape type="obj"><string name="filename" value="missing_mesh.obj"/></shape></scene>""")
+    assert_one_line_error(run("reference", str(f), "--out", str(tmp_path / "r")), "missing_mesh.obj")
+    assert not (tmp_path / "r").exists()
+
+
+def test_scene_command_prints_the_report():
+    proc = run("scene", "cornell-glossy")
+    assert proc.returncode == 0, proc.stderr
+    assert "lobes: delta, glossy, diffuse" in proc.stdout and "emitters: 1 (area)" in proc.stdout
+
+
+def test_scene_without_emitter_warns(tmp_path):
+    f = tmp_path / "dark.xml"
+    f.write_text("""<scene version="3.0.0"><sensor type="perspective"><film type="hdrfilm">
+      <integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>
+      <shape type="sphere"/></scene>""")
+    proc = run("scene", str(f))
+    assert proc.returncode == 0 and "warning: scene 'dark' has no emitter" in proc.stderr
