@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all reproduce bench clean-venv
+.PHONY: setup test test-all reproduce thresholds bench clean-venv
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) harness/backend.py
@@ -24,7 +24,11 @@ test-all: $(STAMP)
 	$(PY) -m pytest -q -m "" 
 
 reproduce: $(STAMP)
-	$(PY) -m harness reproduce configs/reproduce-pt.yaml
+	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml
+	@echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)"
+
+thresholds: $(STAMP)
+	$(PY) -m harness thresholds configs/ci.yaml
 
 bench: $(STAMP)
 	$(PY) -m harness bench tracer --scene cornell-box --width 320 --height 180 --spp 64

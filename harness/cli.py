@@ -73,9 +73,21 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--wavefront", action="store_true", help="also time the wavefront execution path")
     bt.add_argument("--json", action="store_true", help="last line: one JSON object")
 
-    rep = sub.add_parser("reproduce", help="render the configured scenes with PT and write a relMSE table")
-    rep.add_argument("config", help="YAML config (see configs/reproduce-pt.yaml)")
-    rep.add_argument("--out", help="output folder (default results/<config name>)")
+    run = sub.add_parser("run", help="run (or resume) an experiment sweep from a YAML config")
+    run.add_argument("config", nargs="+", help="YAML config(s), see harness/config.py and configs/")
+    run.add_argument("--out", help="output folder (default results/<name>; only with one config)")
+    run.add_argument("--quiet", action="store_true", help="no progress bars or per-run lines (CI)")
+    run.add_argument("--no-report", action="store_true", help="skip writing the tables and plots")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a config key (YAML value; dots for nesting), e.g. --set preset=paper --set scale=4")
+
+    rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
+    rep.add_argument("folder")
+
+    th = sub.add_parser("thresholds", help="derive CI relMSE thresholds from several seeds of a config")
+    th.add_argument("config")
+    th.add_argument("--seeds", type=_positive("--seeds"), default=6)
+    th.add_argument("--out", default=None, help="thresholds file (default: the config's 'thresholds' sibling)")
     return p
 
 
@@ -94,9 +106,15 @@ def main(argv=None) -> int:
         if args.command == "bench" and args.bench == "tracer":
             from harness.bench import bench_tracer
             return bench_tracer(args)
-        if args.command == "reproduce":
-            from harness.reproduce import reproduce
-            return reproduce(args.config, args.out)
+        if args.command == "run":
+            return _run(args)
+        if args.command == "report":
+            return _report(args.folder)
+        if args.command == "thresholds":
+            from harness import regress
+            path = regress.derive_thresholds(args.config, args.seeds, args.out)
+            print(f"thresholds: {path}")
+            return 0
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -131,3 +149,45 @@ def _scene(args) -> int:
     if args.json:
         print(json.dumps(report.to_dict()))
     return 0
+
+
+def _run(args) -> int:
+    from harness import config, runner
+    if args.out and len(args.config) > 1:
+        raise UserError("--out needs exactly one config")
+    overrides = _overrides(args.set)
+    experiments = [config.load(path, overrides) for path in args.config]  # all validated before any work
+    for exp in experiments:
+        folder = runner.run_experiment(exp, args.out, quiet=args.quiet)
+        if not args.no_report:
+            _report(folder)
+    return 0
+
+
+def _report(folder) -> int:
+    import os
+    from harness import report
+    if not os.path.isdir(os.path.join(folder, "cells")):
+        raise UserError(f"{folder} is not an experiment folder (no cells/)")
+    paths = report.write_report(folder)
+    print(f"tables: {paths['table_md']} (.csv, .tex), ranking: {paths['ranking']}, "
+          f"plots: {os.path.join(folder, 'plots')}")
+    return 0
+
+
+def _overrides(items) -> dict:
+    import yaml
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise UserError(f"--set expects KEY=VALUE, got '{item}'")
+        key, value = item.split("=", 1)
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        try:
+            node[parts[-1]] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise UserError(f"--set {key}: cannot parse value '{value}'") from None
+    return out

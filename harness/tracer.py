@@ -151,6 +151,7 @@ class Tracer:
         depth = self.config.max_depth
         self.max_depth = UNBOUNDED if depth < 0 else depth
         self.power = self.config.mis == "power"
+        self.guide_seconds = 0.0  # host-guide time of the current pass (fused Dr.Jit guides: not separable)
         self.guide.prepare(scene, self.analysis)
 
     def effective(self) -> dict:
@@ -179,6 +180,7 @@ class Tracer:
         film = sensor.film()
         w, h = (int(v) for v in film.crop_size())
         backend.check_memory(w * h * spp, BYTES_PER_PATH[mode + ("+records" if collect else "")], w, h, "render pass")
+        self.guide_seconds = 0.0
         t0 = time.perf_counter()
         with dr.suspend_grad():
             sampler, spp = ADIntegrator.prepare(None, sensor=sensor, seed=seed, spp=spp, aovs=[])
@@ -201,7 +203,7 @@ class Tracer:
             image = film.develop()
             dr.eval(image, n_bad)
         stats.update(execution=mode, seconds=time.perf_counter() - t0, n_nonfinite=int(n_bad[0]),
-                     samples=int(dr.width(state.L)))
+                     samples=int(dr.width(state.L)), guide_seconds=self.guide_seconds)
         return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats)
 
     # ------------------------------------------------------------------------------------------
@@ -421,6 +423,16 @@ class Tracer:
         # Evaluate the first half of the bounce once, so the second kernel reads it instead of
         # recomputing the intersection (tracer.md §6, architecture B).
         dr.eval(query, u2, wo_bsdf, wo_em, guided, *evaluated)
+        dr.sync_thread()
+        t0 = time.perf_counter()
+        try:
+            return self._host_guide_call(query, u2, wo_bsdf, wo_em, guided)
+        finally:
+            dr.sync_thread()
+            self.guide_seconds += time.perf_counter() - t0
+
+    def _host_guide_call(self, query, u2, wo_bsdf, wo_em, guided) -> GuideVertex:
+        """Compact the lanes that need a query, call the host guide, scatter its answers back."""
         n = dr.width(guided)
         idx = dr.compress(guided)
         m = dr.width(idx)

@@ -23,7 +23,14 @@ def names() -> list[str]:
 
 
 def get(name: str):
-    """The Guide class registered as ``name`` (imported on first use)."""
+    """The Guide class registered as ``name`` (imported on first use), or a ``module:Class`` path, so
+    a method can be tried from a config before it is registered."""
+    if name not in REGISTRY and ":" in name:
+        module, cls = name.split(":", 1)
+        try:
+            return getattr(importlib.import_module(module), cls)
+        except (ImportError, AttributeError) as exc:
+            raise UnknownMethodError(f"cannot import method '{name}': {exc}") from None
     if name not in REGISTRY:
         close = difflib.get_close_matches(name, REGISTRY, n=3)
         hint = f"; did you mean {', '.join(close)}?" if close else ""
@@ -36,6 +43,6 @@ def get(name: str):
 def create(name: str, overrides: dict | None = None):
     """Instantiate method ``name`` with the registry defaults, then ``overrides`` (unknown keys fail)."""
     cls = get(name)
-    params = dict(REGISTRY[name][1])
+    params = dict(REGISTRY[name][1]) if name in REGISTRY else {}
     params.update(overrides or {})
     return cls(**params)

@@ -108,3 +108,45 @@ class TorchLobeGuide(LobeGuide):
                            wo=mi.Vector3f(to_mi(wo[:, 0]), to_mi(wo[:, 1]), to_mi(wo[:, 2])),
                            pdf_wo=to_mi(pdf(wo)), pdf_bsdf=to_mi(pdf(vec(wo_bsdf))),
                            pdf_nee=to_mi(pdf(vec(wo_nee))))
+
+
+class LearnedLobeGuide(LobeGuide):
+    """A toy *learning* guide for harness tests: after each training pass it points its lobe at the
+    record-weighted mean incident direction (weights mean(Li)·mean(f·cos)/pdf, the PPG-style target)."""
+    name = "test-learned-lobe"
+    record_fields = frozenset({"wo", "Li", "bsdf_cos", "pdf"})
+
+    def __init__(self, config=None, **overrides):
+        super().__init__(config, **overrides)
+        self.updates = 0
+        self.axis = super()._axis_tuple()
+
+    def _axis_tuple(self):
+        return self.axis
+
+    def update(self, records):
+        self.updates += 1
+        r = records.numpy()
+        if records.size == 0:
+            return {}
+        w = r["Li"].mean(axis=1) * r["bsdf_cos"].mean(axis=1) / r["pdf"]
+        d = (w[:, None] * r["wo"]).sum(axis=0)
+        n = float(np.linalg.norm(d))
+        if n > 0 and np.isfinite(n):
+            self.axis = tuple(float(x) for x in d / n)
+        return {"records": int(records.size)}
+
+
+class NoopTrainingGuide(Guide):
+    """Samples exactly like PT but asks for records: training passes must leave the image unchanged."""
+    name = "test-noop-training"
+    bsdf_only = True
+    record_fields = frozenset({"Li"})
+
+    def __init__(self, config=None, **overrides):
+        super().__init__(config, **overrides)
+        self.updates = 0
+
+    def update(self, records):
+        self.updates += 1
+        return {"cache_seconds": 0.0}

@@ -1,0 +1,14 @@
+# CI regression sweep: tiny, fixed seeds, a few minutes on 2 cores. Thresholds: configs/ci-thresholds.yaml
+# (make thresholds). Every registered method belongs here once it lands.
+name: ci
+preset: practical
+scenes: [cornell-glossy, door, furnace]
+methods: [pt]
+budget: {spp: 32}
+spp_per_pass: 8
+runs: 2
+base_seed: 0
+width: 48
+height: 32
+metrics:
+  reference_spp: 2048
