@@ -64,10 +64,10 @@ def test_missing_libllvm(tmp_path):
 
 def test_unknown_config_key(tmp_path):
     cfg = tmp_path / "c.yaml"
-    cfg.write_text("name: x\nscenes: [cornell-box]\nsppp: 4\n")
-    assert_one_line_error(run("reproduce", str(cfg), "--out", str(tmp_path / "o")), "unknown key 'sppp'")
-    cfg.write_text("scenes: [cornell-box]\ntracer: {max_bounces: 3}\n")
-    assert_one_line_error(run("reproduce", str(cfg), "--out", str(tmp_path / "o")), "max_bounces")
+    cfg.write_text("name: x\nscenes: [cornell-box]\nmethods: [pt]\nbudget: {spp: 8}\nsppp: 4\n")
+    assert_one_line_error(run("run", str(cfg), "--out", str(tmp_path / "o")), "unknown key 'sppp'")
+    cfg.write_text("scenes: [cornell-box]\nmethods: [pt]\nbudget: {spp: 8}\ntracer: {max_bounces: 3}\n")
+    assert_one_line_error(run("run", str(cfg), "--out", str(tmp_path / "o")), "max_bounces")
     assert not (tmp_path / "o").exists()
 
 
