@@ -18,7 +18,8 @@ key (with the closest valid one), and nothing in the results folder is touched. 
 ``method_defaults``  overrides given to every method whose Config has the key (e.g. the preset's
                    ``bsdf_fraction``); methods without it ignore it, recorded in the resolved config
 ``metrics``        ``reference_spp``, ``checkpoints_spp``, ``checkpoints_seconds``, ``references``
-                   (optional ``{scene: path.exr}`` to use given references instead of rendering)
+                   (optional ``{scene: path.exr}`` to use given references instead of rendering),
+                   ``save_snapshots`` (also write the running image at each checkpoint as EXR)
 ``variant``        Mitsuba variant (default: automatic)
 """
 from __future__ import annotations
@@ -41,7 +42,7 @@ PRESETS = {
 }
 TOP_KEYS = {"name", "preset", "scenes", "methods", "budget", "training_fraction", "runs", "base_seed", "width",
             "height", "scale", "spp_per_pass", "tracer", "method_defaults", "metrics", "variant"}
-METRIC_KEYS = {"reference_spp", "checkpoints_spp", "checkpoints_seconds", "references"}
+METRIC_KEYS = {"reference_spp", "checkpoints_spp", "checkpoints_seconds", "references", "save_snapshots"}
 DEFAULT_TRAINING = {"spp": 0.33, "seconds": 0.30}
 
 
@@ -72,6 +73,7 @@ class Experiment:
     checkpoints_spp: list
     checkpoints_seconds: list
     references: dict
+    save_snapshots: bool
     variant: str | None
     source: str = ""
 
@@ -179,7 +181,8 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
         reference_spp=_positive_int(metrics.get("reference_spp", 4096), "metrics.reference_spp", where),
         checkpoints_spp=sorted(metrics.get("checkpoints_spp") or []),
         checkpoints_seconds=sorted(metrics.get("checkpoints_seconds") or []),
-        references=refs, variant=cfg.get("variant"), source=os.path.abspath(path))
+        references=refs, save_snapshots=bool(metrics.get("save_snapshots", False)), variant=cfg.get("variant"),
+        source=os.path.abspath(path))
     _validate_components(exp, where)
     return exp
 

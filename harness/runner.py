@@ -164,6 +164,8 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             m = metrics.image_metrics(total / spp, ref)
             conv.append({"spp": spp, "seconds": clock.elapsed, "relmse": m["relmse"], "mse": m["mse"],
                          "mape": m["mape"], "status": m["status"]})
+            if exp.save_snapshots:
+                conv[-1]["image"] = (total / spp).astype(np.float32)
             pending_spp = [c for c in pending_spp if spp < c]
             pending_sec = [c for c in pending_sec if clock.elapsed < c]
     final = total / spp
@@ -250,7 +252,15 @@ def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
                 refs[desc["name"]] = (image, meta)
         ref, ref_meta = refs[desc["name"]]
         bar.set_postfix_str(f"{desc['name']} {m.label} seed {seed}")
-        row, conv, image = run_cell(exp, scene, ref, m, seed)
+        inner = tqdm(total=exp.budget, desc="  " + ("spp" if exp.budget_kind == "spp" else "seconds"),
+                     disable=quiet, leave=False, file=sys.stderr, position=1,
+                     bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f}")
+
+        def progress(n_pass, spp, elapsed, inner=inner):
+            inner.n = min(spp if exp.budget_kind == "spp" else elapsed, exp.budget)
+            inner.refresh()
+        row, conv, image = run_cell(exp, scene, ref, m, seed, progress=progress)
+        inner.close()
         row.update(experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
                    seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
                    ref_spp=ref_meta.get("spp"), cell=key, commit=prov["git"]["commit"], dirty=prov["git"]["dirty"],
@@ -258,6 +268,11 @@ def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
                    python=prov["python"], date=time.strftime("%Y-%m-%dT%H:%M:%S"))
         write_exr(os.path.join(out, "images", f"{desc['name']}_{m.label}_seed{seed}.exr"), image,
                   {"cell": key, "scene": desc["name"], "method": m.label, "seed": seed, "spp": row["spp"]})
+        for c in conv:
+            snapshot = c.pop("image", None)
+            if snapshot is not None:
+                write_exr(os.path.join(out, "images", "snapshots", f"{desc['name']}_{m.label}_seed{seed}_spp{c['spp']}.exr"),
+                          snapshot, {"cell": key, "spp": c["spp"], "seconds": c["seconds"]})
         # the cell file is written last: it is the commit point of the cell
         write_atomic(os.path.join(out, "cells", f"{key}.json"), json.dumps({"row": row, "convergence": conv}))
         bar.update(1)

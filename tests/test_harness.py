@@ -135,7 +135,7 @@ spp_per_pass: 4
 runs: 2
 width: 16
 height: 16
-metrics: {reference_spp: 256, checkpoints_spp: [4, 8, 16]}
+metrics: {reference_spp: 256, checkpoints_spp: [4, 8, 16], save_snapshots: true}
 """
 
 
@@ -169,6 +169,7 @@ def test_sweep_killed_and_resumed_then_reported(tmp_path):
     assert len(runs) == 8 and {"commit", "variant", "device", "seconds_tracing", "peak_rss_mb", "cell"} <= set(runs.columns)
     conv = pd.read_csv(out / "convergence.csv")
     assert sorted(conv.spp.unique()) == [4, 8, 16]
+    assert len(list((out / "images" / "snapshots").glob("*.exr"))) == 8 * 3
 
 
 # ---- CI regression ---------------------------------------------------------------------------------
