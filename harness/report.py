@@ -55,9 +55,10 @@ def write_report(folder: str) -> dict:
     if runs.empty:
         from harness.backend import UserError
         raise UserError(f"no finished runs in {folder}")
+    scenes, methods = _order(folder, runs)
+    runs = runs.assign(_s=runs.scene.map(scenes.index), _m=runs.method.map(methods.index)).sort_values(
+        ["_s", "_m", "seed"]).drop(columns=["_s", "_m"])
     summary = summarize(runs)
-    methods = list(dict.fromkeys(runs["method"]))
-    scenes = list(dict.fromkeys(runs["scene"]))
     budget = f"{runs['budget_kind'].iloc[0]} budget {runs['budget'].iloc[0]:g}"
     R = int(summary["R"].max())
     definition = metrics.DEFINITION.replace("mean of R runs", f"mean of {R} runs")
@@ -93,6 +94,21 @@ def write_report(folder: str) -> dict:
     return paths
 
 
+def _order(folder, runs):
+    """Scenes and methods in the order the experiment's config lists them (then any others)."""
+    scenes, methods = [], []
+    path = os.path.join(folder, "config.resolved.yaml")
+    if os.path.exists(path):
+        import yaml
+        with open(path) as fh:
+            cfg = yaml.safe_load(fh) or {}
+        scenes = [s if s in set(runs.scene) else os.path.splitext(os.path.basename(s))[0] for s in cfg.get("scenes", [])]
+        methods = [m["label"] for m in cfg.get("methods", [])]
+    scenes = [s for s in dict.fromkeys(scenes + list(runs.scene)) if s in set(runs.scene)]
+    methods = [m for m in dict.fromkeys(methods + list(runs.method)) if m in set(runs.method)]
+    return scenes, methods
+
+
 def _ranking(summary, methods, definition) -> str:
     base = "pt" if "pt" in methods else methods[0]
     lines = ["# Ranking", "", f"| method | mean rank | wins | geometric mean of relMSE ratio vs {base} |", "|---|---|---|---|"]
@@ -111,6 +127,7 @@ def _ranking(summary, methods, definition) -> str:
 
 def _plots(conv, folder, scenes, methods) -> list:
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     os.makedirs(os.path.join(folder, "plots"), exist_ok=True)
@@ -134,6 +151,8 @@ def _plots(conv, folder, scenes, methods) -> list:
             ax.set_yscale("log")
             ax.set_xlabel(x)
             ax.set_ylabel("relMSE")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.grid(True, which="both", alpha=0.3)
         axes[0].legend()
         fig.suptitle(f"{scene}: relMSE (mean over runs, band = min..max)")

@@ -124,6 +124,10 @@ class LearnedLobeGuide(LobeGuide):
     def _axis_tuple(self):
         return self.axis
 
+    def _axis(self):
+        # opaque: a learned value baked in as a literal would recompile the kernel after every update
+        return mi.Vector3f(*(dr.opaque(mi.Float, c) for c in self.axis))
+
     def update(self, records):
         self.updates += 1
         r = records.numpy()
