@@ -11,7 +11,7 @@ key (with the closest valid one), and nothing in the results folder is touched. 
                    ``{method: NAME, label: LABEL, config: {overrides}}``
 ``budget``         exactly one of ``{spp: N}`` or ``{seconds: S}``
 ``training_fraction``  share of the budget spent training (default 0.33 of spp, 0.30 of time)
-``runs``, ``base_seed``  seeds base_seed .. base_seed + runs - 1, one independent run each
+``runs``, ``base_seed``  seeds base_seed .. base_seed + runs - 1, one independent run each (``n_runs`` = runs)
 ``width``, ``height``, ``scale``  resolution (default: the scene's own, times ``scale``)
 ``spp_per_pass``   samples per pixel of one pass (a power of two avoids recompiles)
 ``tracer``         ``TracerConfig`` overrides (max_scattering_events, nee, russian_roulette, ...)
@@ -40,7 +40,7 @@ PRESETS = {
               "method_defaults": {"bsdf_fraction": 0.3}},
     "practical": {"runs": 3, "tracer": {"max_scattering_events": 6, "nee": True, "russian_roulette": True}},
 }
-TOP_KEYS = {"name", "preset", "scenes", "methods", "budget", "training_fraction", "runs", "base_seed", "width",
+TOP_KEYS = {"name", "preset", "scenes", "methods", "budget", "training_fraction", "runs", "n_runs", "base_seed", "width",
             "height", "scale", "spp_per_pass", "tracer", "method_defaults", "metrics", "variant"}
 METRIC_KEYS = {"reference_spp", "checkpoints_spp", "checkpoints_seconds", "references", "save_snapshots"}
 DEFAULT_TRAINING = {"spp": 0.33, "seconds": 0.30}
@@ -138,6 +138,10 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
     preset = raw.get("preset", "practical")
     if preset not in PRESETS:
         raise UserError(f"unknown preset '{preset}' in {where}; valid presets: {', '.join(PRESETS)}")
+    if "n_runs" in raw:  # the DF code's name for it
+        if "runs" in raw:
+            raise UserError(f"give one of 'runs' or 'n_runs' in {where}, not both")
+        raw = {("runs" if k == "n_runs" else k): v for k, v in raw.items()}
     cfg = _merge(PRESETS[preset], {k: v for k, v in raw.items() if k != "preset"})
 
     budget = cfg.get("budget")

@@ -70,6 +70,7 @@ def test_presets_and_defaults(tmp_path):
     assert paper.method_defaults == {"bsdf_fraction": 0.3} and paper.training_fraction == 0.33
     timed = config.load(write(tmp_path, BASE.replace("budget: {spp: 16}", "budget: {seconds: 2}")))
     assert timed.training_fraction == 0.30 and timed.tracer["nee"] is True
+    assert config.load(write(tmp_path, BASE.replace("runs: 1", "n_runs: 4"))).runs == 4
 
 
 def test_bad_output_folder_and_reference_leave_results_untouched(tmp_path):
