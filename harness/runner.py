@@ -113,6 +113,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     if warm.guide.needs_training:
         res = warm.render_pass(spp_pass, WARMUP_SEED, collect=True)
         warm.guide.update(res.records)
+        warm.guide.end_training()
     warm.render_pass(spp_pass, WARMUP_SEED + 1)
     del warm
 
@@ -127,6 +128,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     if exp.budget_kind == "spp":
         n_passes = int(exp.budget) // spp_pass
         n_train_passes = int(round(exp.training_fraction * n_passes)) if trains else 0
+    still_training = trains
     while True:
         if exp.budget_kind == "spp":
             if n_pass >= n_passes:
@@ -136,6 +138,12 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             if clock.elapsed >= exp.budget:
                 break
             training = trains and clock.elapsed < exp.training_fraction * exp.budget
+        if still_training and not training:  # freeze once, timed as training
+            with clock:
+                t_up = time.perf_counter()
+                guide.end_training()
+                t["training"] += time.perf_counter() - t_up
+            still_training = False
         with clock:
             start = clock.elapsed
             res = tracer.render_pass(spp_pass, pass_seed(seed, n_pass), collect=training)
@@ -168,6 +176,8 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
                 conv[-1]["image"] = (total / spp).astype(np.float32)
             pending_spp = [c for c in pending_spp if spp < c]
             pending_sec = [c for c in pending_sec if clock.elapsed < c]
+    if still_training:  # every pass trained (training fraction near 1): freeze all the same
+        guide.end_training()
     final = total / spp
     m = metrics.image_metrics(final, ref)
     if not conv or conv[-1]["spp"] != spp:

@@ -192,6 +192,8 @@ class Tracer:
                 stats = {}
             else:
                 state, records, stats = self._wavefront(state, sampler, collect)
+                if records is not None:
+                    records.spp = spp
             L = dr.select(state.valid_ray, state.L, 0.0)
             block = film.create_block()
             block.set_coalesce(block.coalesce() and spp >= 4)

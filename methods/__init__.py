@@ -10,6 +10,7 @@ import importlib
 
 REGISTRY: dict[str, tuple[str, dict]] = {
     "pt": ("methods.pt:PathTracing", {}),
+    "ppg": ("methods.ppg:PPG", {}),
 }
 
 

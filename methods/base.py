@@ -72,6 +72,7 @@ class Records:
     bounce: Any = None
     sample_index: Any = None
     size: int = 0
+    spp: int = 0            # samples per pixel of the pass that produced the records
     counts: dict = dataclasses.field(default_factory=dict)
 
     def numpy(self) -> dict:
@@ -142,6 +143,10 @@ class Guide:
 
     def update(self, records: Records) -> dict:
         """Learn from one training pass; returns statistics to log (may be empty)."""
+        return {}
+
+    def end_training(self) -> dict:
+        """Called once when the schedule stops training; the guide is frozen afterwards."""
         return {}
 
     # ---- what a method implements ---------------------------------------------------------------

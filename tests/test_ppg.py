@@ -1,0 +1,120 @@
+"""PPG's spatial tree, forest copies, record handling, and the guide end to end (unbiased, helps)."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from harness import scenes
+from harness.backend import init
+from harness.reference import render_native
+from harness.tracer import Tracer, TracerConfig
+from methods import ppg
+from methods.base import ConfigError, Records
+from stats import assert_unbiased, pass_stats
+
+mi = init()
+import drjit as dr  # noqa: E402
+
+
+def test_stree_threshold_sequences():
+    assert [ppg.stree_threshold(12000, k, 4) for k in range(4)] == [12000, 16970, 24000, 33941]
+    assert [ppg.stree_threshold(4000, k, 1) for k in range(4)] == [2000, 2828, 4000, 5656]
+
+
+def test_stree_cube_refinement_axes_and_device_lookup():
+    st = ppg.STree.over_box([-1, 0, 2], [3, 1, 2.5])
+    assert np.allclose(st.lo, [-1, 0, 2]) and st.extent == 4.0          # keeps min, edge = max extent
+    source, scale = st.refine(np.array([10000.0]), 4000)
+    leaves = np.nonzero(st.child[:, 0] < 0)[0]
+    assert len(leaves) == 4 and np.allclose(scale[st.leaf_tree[leaves]], 0.25)  # 10000/4 <= 4000
+    assert list(st.axis[:3]) == [0, 1, 1] and np.all(source[st.leaf_tree[leaves]] == 0)
+    assert np.all(st.axis[leaves] == 2)                                     # splits cycle x, y, z
+    rng = np.random.default_rng(0)
+    x = st.lo + rng.random((5000, 3)) * st.extent
+    _, host_tree, size = st.lookup(x)
+    dev = st.to_device(mi)
+    tree, dsize = ppg.device_stree_lookup(mi, dr, dev, mi.Point3f(x.T.astype(np.float32)), True, with_size=True)
+    assert np.mean(np.array(tree) == host_tree) > 0.999                      # float32 vs float64 at split planes
+    assert np.allclose(np.array(dsize).T, size)
+
+
+def test_take_trees_copies_topology_and_energy():
+    rng = np.random.default_rng(1)
+    f = ppg.DTreeForest.single_node(3).reset(0.01)
+    f.splat_nearest(rng.integers(0, 3, 5000), rng.random((5000, 2)) ** 3, rng.random(5000), np.ones(5000))
+    f.build()
+    g = ppg.take_trees(f, np.array([2, 0, 2]))
+    uv = rng.random((2000, 2))
+    for new, old in ((0, 2), (1, 0), (2, 2)):
+        assert np.allclose(g.pdf_np(np.full(2000, new), uv), f.pdf_np(np.full(2000, old), uv))
+    assert list(g.nodes_per_tree()) == [f.nodes_per_tree()[2], f.nodes_per_tree()[0], f.nodes_per_tree()[2]]
+    assert np.allclose(g.weight, f.weight[[2, 0, 2]])
+
+
+def test_bad_options_fail_naming_the_key():
+    for key, value in (("rho", 0.0), ("bsdf_fraction", 1.0), ("spatial_threshold", -1.0),
+                       ("spatial_filter", "gauss"), ("max_depth", 40)):
+        with pytest.raises(ConfigError, match=key):
+            ppg.PPG(**{key: value})
+
+
+def test_bad_records_are_rejected_counted_and_never_reach_the_tree():
+    s, _ = scenes.load("cornell-box", 8, 8)
+    guide = ppg.PPG()
+    guide.prepare(s)
+    n = 8
+    Li = np.ones((3, n), np.float32)
+    Li[0, 0], Li[1, 1], Li[2, 2], Li[0, 3] = np.nan, np.inf, -1.0, 1e30
+    pdf = np.ones(n, np.float32)
+    pdf[4] = 0.0
+    rec = Records(p=mi.Point3f(np.zeros((3, n), np.float32)), wo=mi.Vector3f(np.tile([[0], [0], [1.0]], n).astype(np.float32)),
+                  pdf=mi.Float(pdf), Li=mi.Color3f(Li), size=n, spp=4)
+    guide.update(rec)
+    assert guide.stats["rejected"] == 4                   # NaN, Inf, negative, zero pdf
+    # the pass finished iteration 0: its trees are now the sampling trees
+    assert guide.sampling.weight.sum() == 4               # the enormous one is finite and kept
+    assert np.all(np.isfinite(guide.sampling.sums)) and guide.sampling.total.sum() > 0
+
+
+@functools.lru_cache(maxsize=None)
+def trained(name, res, nee, passes=7, spp=4, alpha=0.5):
+    s, _ = scenes.load(name, res, res)
+    guide = ppg.PPG(bsdf_fraction=alpha)
+    t = Tracer(s, TracerConfig(nee=nee, russian_roulette=False), guide)
+    for i in range(passes):
+        guide.update(t.render_pass(spp, 500 + i, collect=True).records)
+    guide.end_training()
+    return s, t, guide
+
+
+def frozen_passes(t, k, spp, seed0=900):
+    return np.stack([t.render_pass(spp, seed0 + i).image for i in range(k)]).astype(np.float64)
+
+
+@pytest.mark.parametrize("nee", [True, False])
+def test_ppg_unbiased_on_cornell_box(nee):
+    s, t, guide = trained("cornell-box", 32, nee)
+    assert guide.built and guide.stats["builds"] >= 3
+    ref = np.stack([render_native(s, 7, 256, progress=False, seed_offset=7000 + 16 * i) for i in range(16)])
+    assert_unbiased(frozen_passes(t, 64, 32), ref.astype(np.float64), label=f"ppg nee={nee}")  # heavy tails: 64 passes
+
+
+def test_ppg_unbiased_on_furnace():
+    s, t, guide = trained("furnace", 16, True, passes=3)
+    mean, se, _, _ = pass_stats(frozen_passes(t, 8, 16), 4)
+    expected = scenes.furnace_expected(7)
+    assert np.all(np.abs(mean - expected) < 3 * se + 1e-5 * expected), (mean, expected, se)
+
+
+def test_ppg_beats_pt_where_guiding_is_easy():
+    """Cornell box without NEE: the light is found only by sampling, so learning its direction pays."""
+    from harness import metrics
+    s, t, guide = trained("cornell-box", 96, False, passes=15)
+    ref = render_native(s, 7, 4096, progress=False)
+    pt = Tracer(s, TracerConfig(nee=False, russian_roulette=False))
+    ours = frozen_passes(t, 16, 4).mean(axis=0)
+    base = np.stack([pt.render_pass(4, 900 + i).image for i in range(16)]).mean(axis=0)
+    r_ppg, r_pt = metrics.image_metrics(ours, ref)["relmse"], metrics.image_metrics(base, ref)["relmse"]
+    assert r_ppg < 0.6 * r_pt, (r_ppg, r_pt)
