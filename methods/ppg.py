@@ -248,24 +248,28 @@ class DeviceForest:
 
 
 def device_pdf(mi, dr, forest: DeviceForest, tree, uv, active=True):
-    """Solid-angle pdf of the trees ``tree`` (mi.UInt32) at square points ``uv`` (mi.Point2f)."""
+    """Solid-angle pdf of the trees ``tree`` (mi.UInt32) at square points ``uv`` (mi.Point2f).
+
+    A per-lane loop that stops at each lane's leaf (at most MAX_DEPTH levels): lanes in shallow
+    regions do not pay for the deepest ones."""
     active = mi.Bool(active)
     nonempty = dr.gather(mi.Bool, forest.nonempty, tree, active)
     node = dr.gather(mi.UInt32, forest.root, tree, active)
-    u, v = mi.Float(uv.x), mi.Float(uv.y)
-    p = mi.Float(1.0)
-    going = active & nonempty
-    for _ in range(MAX_DEPTH):  # unrolled: <= 20 levels, each a gather; lanes stop at their leaf
+
+    def body(node, u, v, p, going):
         bu, bv = u >= 0.5, v >= 0.5
-        slot = dr.select(bu, 1, 0) + dr.select(bv, 2, 0)
-        idx = node * 4 + mi.UInt32(slot)
+        idx = node * 4 + dr.select(bu, 1, 0) + dr.select(bv, 2, 0)
         share = dr.gather(mi.Float, forest.share, idx, going)
         p = dr.select(going, p * 4.0 * share, p)
         nxt = dr.gather(mi.Int32, forest.child, idx, going)
         u = dr.select(going, 2.0 * u - dr.select(bu, 1.0, 0.0), u)
         v = dr.select(going, 2.0 * v - dr.select(bv, 1.0, 0.0), v)
         going &= (nxt >= 0) & (share > 0)
-        node = dr.select(going, mi.UInt32(nxt), node)
+        return dr.select(going, mi.UInt32(nxt), node), u, v, p, going
+
+    state = (node, mi.Float(uv.x), mi.Float(uv.y), dr.full(mi.Float, 1.0, dr.width(node)), active & nonempty)
+    _, _, _, p, _ = dr.while_loop(state=state, cond=lambda *s: s[-1], body=body, label="dtree_pdf",
+                                  max_iterations=MAX_DEPTH)
     return dr.select(active, dr.select(nonempty, p, 1.0) * INV_FOUR_PI, 0.0)
 
 
@@ -274,34 +278,37 @@ def device_sample(mi, dr, forest: DeviceForest, tree, u2, active=True):
 
     One 2D sample per guided sample, rescaled level by level in float64 (about 2 bits per level), so
     the sampler's dimension count stays fixed. The column is chosen with P(u < 1/2) = (s0 + s2)/t, the
-    row within it with s0/(s0 + s2) or s1/(s1 + s3)."""
+    row within it with s0/(s0 + s2) or s1/(s1 + s3). A per-lane loop that stops at the lane's leaf."""
     active = mi.Bool(active)
     nonempty = dr.gather(mi.Bool, forest.nonempty, tree, active)
     node = dr.gather(mi.UInt32, forest.root, tree, active)
-    x, y = mi.Float64(u2.x), mi.Float64(u2.y)
-    lo_u, lo_v, size = mi.Float64(0.0), mi.Float64(0.0), mi.Float64(1.0)
-    p = mi.Float(1.0)
-    going = active & nonempty
-    for _ in range(MAX_DEPTH):
+    tiny = 1e-300
+
+    def body(node, x, y, lo_u, lo_v, size, p, going):
         base = node * 4
         s = [dr.gather(mi.Float, forest.share, base + i, going) for i in range(4)]
         left = mi.Float64(s[0] + s[2])
         pick_right = x >= left
-        x = dr.select(pick_right, (x - left) / dr.maximum(1.0 - left, 1e-300), x / dr.maximum(left, 1e-300))
-        top_l, top_r = mi.Float64(s[0]) / dr.maximum(left, 1e-300), mi.Float64(s[1]) / dr.maximum(1.0 - left, 1e-300)
-        top = dr.select(pick_right, top_r, top_l)
+        x = dr.select(pick_right, (x - left) / dr.maximum(1.0 - left, tiny), x / dr.maximum(left, tiny))
+        top = dr.select(pick_right, mi.Float64(s[1]) / dr.maximum(1.0 - left, tiny),
+                        mi.Float64(s[0]) / dr.maximum(left, tiny))
         pick_up = y >= top
-        y = dr.select(pick_up, (y - top) / dr.maximum(1.0 - top, 1e-300), y / dr.maximum(top, 1e-300))
-        slot = dr.select(pick_right, 1, 0) + dr.select(pick_up, 2, 0)
+        y = dr.select(pick_up, (y - top) / dr.maximum(1.0 - top, tiny), y / dr.maximum(top, tiny))
         share = dr.select(pick_right, dr.select(pick_up, s[3], s[1]), dr.select(pick_up, s[2], s[0]))
         half = size * 0.5
         lo_u = dr.select(going & pick_right, lo_u + half, lo_u)
         lo_v = dr.select(going & pick_up, lo_v + half, lo_v)
         size = dr.select(going, half, size)
         p = dr.select(going, p * 4.0 * share, p)
-        nxt = dr.gather(mi.Int32, forest.child, base + mi.UInt32(slot), going)
+        nxt = dr.gather(mi.Int32, forest.child, base + dr.select(pick_right, 1, 0) + dr.select(pick_up, 2, 0), going)
         going &= nxt >= 0
-        node = dr.select(going, mi.UInt32(nxt), node)
+        return dr.select(going, mi.UInt32(nxt), node), x, y, lo_u, lo_v, size, p, going
+
+    n = dr.width(node)
+    state = (node, mi.Float64(u2.x), mi.Float64(u2.y), dr.zeros(mi.Float64, n), dr.zeros(mi.Float64, n),
+             dr.full(mi.Float64, 1.0, n), dr.full(mi.Float, 1.0, n), active & nonempty)
+    _, x, y, lo_u, lo_v, size, p, _ = dr.while_loop(state=state, cond=lambda *s: s[-1], body=body,
+                                                    label="dtree_sample", max_iterations=MAX_DEPTH)
     # inside the final cell the remaining (x, y) are uniform; clamp for safety against rounding
     one_minus = float(np.nextafter(np.float32(1), np.float32(0)))
     x, y = dr.clip(x, 0.0, 1.0), dr.clip(y, 0.0, 1.0)
