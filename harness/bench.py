@@ -99,3 +99,62 @@ def bench_scenes(args) -> int:
     if args.json:
         print(json.dumps({"rows": rows, "variant": prov["variant"], "spp": args.spp}))
     return 0
+
+
+def bench_method(args) -> int:
+    """Guide throughput: after ``train_passes`` training passes on ``scene``, time one vertex query
+    (sample + two pdfs, as the tracer asks) on batches of 2^14..2^18 random training-record vertices,
+    plus the time of each update (tree build) and the size of the guide's host state."""
+    import mitsuba as mi
+
+    import methods
+    from harness import scenes
+    from harness.tracer import Tracer, TracerConfig
+    from methods.base import Query
+    scene, desc = scenes.load(args.scene)
+    guide = methods.create(args.method)
+    tracer = Tracer(scene, TracerConfig(), guide)
+    updates = []
+    records = None
+    for i in range(args.train_passes):
+        records = tracer.render_pass(args.spp, 100 + i, collect=True).records
+        t0 = time.perf_counter()
+        guide.update(records)
+        updates.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    guide.end_training()
+    updates.append(time.perf_counter() - t0)
+    host_bytes = sum(getattr(v, "nbytes", 0) for obj in vars(guide).values()
+                     for v in (vars(obj).values() if hasattr(obj, "__dict__") else [obj]))
+    rng = np.random.default_rng(0)
+    rows = []
+    for log_n in range(14, 19):
+        n = 2 ** log_n
+        idx = mi.UInt32(rng.integers(0, max(records.size, 1), n).astype(np.uint32))
+        q = Query(p=dr.gather(mi.Point3f, records.p, idx), n=dr.zeros(mi.Vector3f, n), wi=dr.zeros(mi.Vector3f, n))
+        wo = dr.gather(mi.Vector3f, records.wo, idx)
+        u2 = mi.Point2f(rng.random((2, n)).astype(np.float32))
+        dr.eval(q, wo, u2)
+        times = []
+        for _ in range(5):
+            g = guide.vertex(q, u2, wo, wo, mi.Bool(True))
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            dr.eval(g.wo, g.pdf_wo, g.pdf_bsdf, g.pdf_nee)
+            dr.sync_thread()
+            times.append(time.perf_counter() - t0)
+        t = statistics.median(times[1:])
+        rows.append({"queries": n, "ms": round(1e3 * t, 3), "mqps": round(n / t / 1e6, 3)})
+    result = {"method": args.method, "scene": desc["name"], "train_passes": args.train_passes,
+              "update_ms_median": round(1e3 * statistics.median(updates), 2), "update_ms_max": round(1e3 * max(updates), 2),
+              "host_state_mb": round(host_bytes / 2 ** 20, 3), "rows": rows}
+    print(f"{args.method} on {desc['name']} after {args.train_passes} training passes of {args.spp} spp: "
+          f"update median {result['update_ms_median']} ms (max {result['update_ms_max']} ms), host state "
+          f"{result['host_state_mb']} MB")
+    print("| queries | ms (sample + 2 pdfs) | Mqueries/s |")
+    print("|---|---|---|")
+    for r in rows:
+        print(f"| {r['queries']} | {r['ms']} | {r['mqps']} |")
+    if args.json:
+        print(json.dumps(result))
+    return 0

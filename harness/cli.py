@@ -62,6 +62,12 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--max-depth", type=_max_depth, default=7)
     bs.add_argument("--scale", type=float, default=1.0, help="multiplies the default resolutions")
     bs.add_argument("--json", action="store_true", help="last line: one JSON object")
+    bm = bsub.add_parser("method", help="a guide's sample+pdf throughput, tree build time and memory")
+    bm.add_argument("method", help="registry name (ppg)")
+    bm.add_argument("--scene", default="door")
+    bm.add_argument("--train-passes", type=_positive("--train-passes"), default=7)
+    bm.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per training pass")
+    bm.add_argument("--json", action="store_true")
     bt = bsub.add_parser("tracer", help="native path vs our PT, interleaved in one process")
     bt.add_argument("--scene", default="cornell-box")
     bt.add_argument("--width", type=_positive("--width"), default=320)
@@ -103,6 +109,9 @@ def main(argv=None) -> int:
         if args.command == "bench" and args.bench == "scenes":
             from harness.bench import bench_scenes
             return bench_scenes(args)
+        if args.command == "bench" and args.bench == "method":
+            from harness.bench import bench_method
+            return bench_method(args)
         if args.command == "bench" and args.bench == "tracer":
             from harness.bench import bench_tracer
             return bench_tracer(args)

@@ -101,3 +101,11 @@ def test_scene_without_emitter_warns(tmp_path):
       <shape type="sphere"/></scene>""")
     proc = run("scene", str(f))
     assert proc.returncode == 0 and "warning: scene 'dark' has no emitter" in proc.stderr
+
+
+def test_bench_method_reports_throughput_rows():
+    proc = run("bench", "method", "ppg", "--scene", "furnace", "--train-passes", "2", "--json")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert [r["queries"] for r in result["rows"]] == [2 ** k for k in range(14, 19)]
+    assert all(r["mqps"] > 0 for r in result["rows"]) and result["host_state_mb"] > 0
