@@ -70,9 +70,9 @@ def get_reference(scene_spec: str, width: int | None = None, height: int | None 
 def render_native(scene, max_depth: int, spp: int, progress: bool = True, label: str = "native",
                   seed_offset: int = 1 << 20) -> np.ndarray:
     """Equal-weight average of native ``path`` passes (power-of-two spp per pass, no recompiles)."""
-    mi = backend.init()
     from tqdm import tqdm
-    integrator = mi.load_dict({"type": "path", "max_depth": max_depth})
+
+    from harness.tracer import native_render
     w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
     backend.check_memory(w * h * min(PASS_SPP, spp), 128, w, h, label)
     passes = []
@@ -84,7 +84,7 @@ def render_native(scene, max_depth: int, spp: int, progress: bool = True, label:
     total = None
     bar = tqdm(total=spp, desc=label, unit="spp", disable=not progress, leave=False)
     for i, n in enumerate(passes):
-        img = np.array(mi.render(scene, integrator=integrator, spp=n, seed=seed_offset + i), dtype=np.float64)[..., :3]
+        img = native_render(scene, max_depth, n, seed=seed_offset + i).astype(np.float64)
         total = img * n if total is None else total + img * n
         bar.update(n)
     bar.close()

@@ -584,7 +584,7 @@ class PPG(Guide):
         wo = square_to_dir(mi, dr, uv)
         pdf_bsdf = device_pdf(mi, dr, forest, tree, dir_to_square(mi, dr, wo_bsdf), active)
         pdf_nee = device_pdf(mi, dr, forest, tree, dir_to_square(mi, dr, wo_nee), active)
-        return GuideVertex(alpha=dr.full(mi.Float, 1.0, 1) * self._alpha, wo=wo, pdf_wo=pdf_wo,
+        return GuideVertex(alpha=self._alpha, wo=wo, pdf_wo=pdf_wo,
                            pdf_bsdf=pdf_bsdf, pdf_nee=pdf_nee)
 
     def bsdf_fraction(self, query, active):

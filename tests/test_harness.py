@@ -12,7 +12,7 @@ import pytest
 
 from harness import config, regress, report, runner, scenes
 from harness.backend import UserError
-from harness.tracer import Tracer, TracerConfig
+
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BASE = """name: t
@@ -98,7 +98,6 @@ def _ref(scene):
 
 
 def test_spp_schedule_training_passes_and_equal_weight(tmp_path):
-    from guides import NoopTrainingGuide
     exp = config.load(write(tmp_path, BASE.replace("budget: {spp: 16}", "budget: {spp: 24}").replace(
         "spp_per_pass: 4", "spp_per_pass: 2") + "tracer: {compaction: 'off'}\nmetrics: {reference_spp: 64, checkpoints_spp: [4, 12]}\n"))
     scene, _ = scenes.load("cornell-box", 16, 16)

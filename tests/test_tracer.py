@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from harness import scenes
-from harness.reference import render_native
 from harness.tracer import Tracer, TracerConfig, native_render
 from guides import LobeGuide, TorchLobeGuide
 from stats import assert_unbiased, pass_stats
