@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness import backend
-from methods.base import RECORD_FIELDS, ConfigError, GuideVertex, Query, Records, make_config
+from methods.base import (BASIC_RECORD_FIELDS, NEXT_VERTEX_FIELDS, RECORD_FIELDS, ConfigError, GuideVertex, Query,
+                          Records, make_config)
 
 mi = backend.init()
 import drjit as dr  # noqa: E402  (after the variant is set)
@@ -345,7 +346,12 @@ class Tracer:
             query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
                           roughness=bsdf.eval_attribute_1("alpha", si, guided) if self.product else None)
             wo_em = si.to_world(wo_em_local) if self.nee else dr.zeros(mi.Vector3f)
-            g = self._guide_vertex(query, s2, wo, wo_em, guided, (si, bs, bsdf_weight, f_em, pdf_em_bsdf, u_select))
+            # A guide whose alpha is a constant lets the strategy be chosen before the call, so a host
+            # guide evaluates its conditional once per lane: at its own sample or at the BSDF's.
+            fixed = self.guide.fixed_bsdf_fraction
+            pick = None if fixed is None else guided & (u_select >= fixed)
+            g = self._guide_vertex(query, s2, wo, wo_em, guided, (si, bs, bsdf_weight, f_em, pdf_em_bsdf, u_select),
+                                   pick)
             # A non-finite guide output is counted; alpha falls back to 1 (BSDF sampling) and a bad
             # pdf to 0, so it can never reach the image (pitfalls H7).
             bad_guide = guided & ~(dr.isfinite(g.alpha) & dr.isfinite(g.pdf_wo) & dr.isfinite(g.pdf_bsdf)
@@ -416,24 +422,43 @@ class Tracer:
                 emitted=emitted, emitted_raw=dr.select(_finite(raw), raw, 0.0), nee=nee_L,
                 record=guided & ~sampled_delta & (beta_max != 0.0) & ~bad_beta, p=si.p, n=si.sh_frame.n,
                 wi=si.to_world(si.wi), wo=wo, pdf=pdf_wo, bsdf_cos=f_wo, beta_next=beta_next)
+            self._vertex_properties(out, si, bsdf, s.beta, nee_L, smooth & active & si.is_valid(),
+                                    (p_bsdf_wo, p_guide_wo) if self.guided else (bs.pdf, mi.Float(0.0)))
         return new, out
 
-    def _guide_vertex(self, query, u2, wo_bsdf, wo_em, guided, evaluated) -> GuideVertex:
+    def _vertex_properties(self, out, si, bsdf, beta, nee_L, query, pdfs):
+        """The optional record fields the guide asked for (Records), added to the bounce's outputs."""
+        wanted = self._record_fields()
+        if "pdf_bsdf" in wanted or "pdf_guide" in wanted:
+            out["pdf_bsdf"], out["pdf_guide"] = pdfs
+        if "Ls_nee" in wanted:
+            out["Ls_nee"] = dr.select(beta > 0, nee_L / beta, 0.0)
+        need_next = bool(wanted & NEXT_VERTEX_FIELDS)
+        if need_next:
+            out["query"] = query
+        if need_next or "roughness" in wanted:
+            out["roughness"] = bsdf.eval_attribute_1("alpha", si, query)
+        if need_next or "albedo_diffuse" in wanted or "albedo_specular" in wanted:
+            out["albedo_diffuse"] = mi.Spectrum(bsdf.eval_diffuse_reflectance(si, query))
+            out["albedo_specular"] = mi.Spectrum(bsdf.eval_attribute("specular_reflectance", si, query))
+
+    def _guide_vertex(self, query, u2, wo_bsdf, wo_em, guided, evaluated, pick=None) -> GuideVertex:
         """Ask the guide; host guides get an evaluated, compacted batch of the lanes that need it."""
+        extra = {} if pick is None else {"pick": pick}
         if not self.guide.host:
-            return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided)
+            return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided, **extra)
         # Evaluate the first half of the bounce once, so the second kernel reads it instead of
         # recomputing the intersection (tracer.md §6, architecture B).
-        dr.eval(query, u2, wo_bsdf, wo_em, guided, *evaluated)
+        dr.eval(query, u2, wo_bsdf, wo_em, guided, pick, *evaluated)
         dr.sync_thread()
         t0 = time.perf_counter()
         try:
-            return self._host_guide_call(query, u2, wo_bsdf, wo_em, guided)
+            return self._host_guide_call(query, u2, wo_bsdf, wo_em, guided, pick)
         finally:
             dr.sync_thread()
             self.guide_seconds += time.perf_counter() - t0
 
-    def _host_guide_call(self, query, u2, wo_bsdf, wo_em, guided) -> GuideVertex:
+    def _host_guide_call(self, query, u2, wo_bsdf, wo_em, guided, pick=None) -> GuideVertex:
         """Compact the lanes that need a query, call the host guide, scatter its answers back."""
         n = dr.width(guided)
         idx = dr.compress(guided)
@@ -446,7 +471,8 @@ class Tracer:
         take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
         q = Query(p=take(query.p), n=take(query.n), wi=take(query.wi),
                   roughness=None if query.roughness is None else take(query.roughness))
-        g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m))
+        extra = {} if pick is None else {"pick": take(pick)}
+        g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m), **extra)
         for name in ("alpha", "wo", "pdf_wo", "pdf_bsdf", "pdf_nee"):
             value = getattr(g, name)
             target = getattr(out, name)
@@ -459,20 +485,26 @@ class Tracer:
     # Training records
     # ------------------------------------------------------------------------------------------
     def _record_fields(self) -> set:
-        """Fields the guide asked for (a guide that declares none gets all of them)."""
-        return set(self.guide.record_fields) or set(RECORD_FIELDS)
+        """Fields the guide asked for (a guide that declares none gets the basic ones)."""
+        return set(self.guide.record_fields) or set(BASIC_RECORD_FIELDS)
 
     def _compress_records(self, out):
         """Keep this bounce's per-lane contributions (full width) and its records (compacted).
 
-        Only the asked-for vertex fields are gathered; pdf and beta_next are always needed (Li, checks)."""
+        Only the asked-for vertex fields are gathered; pdf and beta_next are always needed (Li, checks).
+        With ``next_*`` fields the vertex properties stay at full width, for the previous bounce's
+        records to gather by lane."""
         idx = dr.compress(out["record"])
         fields = {"lane": idx}
-        wanted = self._record_fields() & {"p", "n", "wi", "wo", "bsdf_cos"} | {"pdf", "beta_next"}
-        for name in sorted(wanted):
+        wanted = self._record_fields()
+        own = wanted & (RECORD_FIELDS - NEXT_VERTEX_FIELDS - {"Li", "bounce", "sample_index", "beta"})
+        for name in sorted(own | {"pdf", "beta_next"}):
             x = out[name]
             fields[name] = dr.gather(type(x), x, idx)
-        contrib = {k: out[k] for k in ("emitted", "emitted_raw", "nee")}
+        keep = ("emitted", "emitted_raw", "nee")
+        if wanted & NEXT_VERTEX_FIELDS:
+            keep += ("query", "p", "n", "roughness", "albedo_diffuse", "albedo_specular")
+        contrib = {k: out[k] for k in keep}
         dr.eval(fields, contrib)
         return contrib, fields
 
@@ -493,7 +525,7 @@ class Tracer:
             contrib, _ = bounces[j]
             suffix[j] = suffix[j + 1] + contrib["emitted"] + contrib["nee"]
             dr.eval(suffix[j])
-        parts = {name: [] for name in wanted | {"Li"}}
+        parts = {name: [] for name in (wanted | {"Li"}) & RECORD_FIELDS}
         counts = {"candidates": 0, "dropped_nonfinite": 0, "dropped_zero_pdf": 0}
         for k in range(n_bounces):
             _, f = bounces[k]
@@ -508,13 +540,17 @@ class Tracer:
             acc = dr.gather(mi.Spectrum, acc, f["lane"]) if dr.width(acc) > 1 else mi.Spectrum(acc)
             beta = f["beta_next"]
             Li = dr.select(beta > 0, acc / beta, 0.0)
+            extra = {"beta": beta}
+            if wanted & NEXT_VERTEX_FIELDS:
+                extra.update(self._next_vertex(bounces[k + 1][0] if k + 1 < n_bounces else None, f["lane"],
+                                               target, beta))
             keep = _finite(Li) & dr.isfinite(f["pdf"]) & (f["pdf"] > 0)
             counts["candidates"] += dr.width(f["lane"])
             counts["dropped_nonfinite"] += int(dr.count(~_finite(Li) | ~dr.isfinite(f["pdf"]))[0])
             counts["dropped_zero_pdf"] += int(dr.count(dr.isfinite(f["pdf"]) & (f["pdf"] <= 0))[0])
             sel = dr.compress(keep)
             values = {"Li": Li, "bounce": dr.full(mi.UInt32, k, dr.width(f["lane"])), "sample_index": f["lane"],
-                      **{name: f[name] for name in wanted & f.keys()}}
+                      **extra, **{name: f[name] for name in wanted & f.keys()}}
             for name in parts:
                 x = values[name]
                 parts[name].append(dr.gather(type(x), x, sel))
@@ -530,6 +566,24 @@ class Tracer:
         rec.size = size
         counts["kept"] = size
         return rec
+
+
+    @staticmethod
+    def _next_vertex(nxt, lane, target, beta) -> dict:
+        """``next_*`` record fields: the vertex each record's ray reached, gathered by lane."""
+        m = dr.width(lane)
+        if nxt is None:  # the path loop ended with this bounce: no next vertex was traced
+            zero3 = dr.zeros(mi.Vector3f, m)
+            return {"next_query": dr.zeros(mi.Bool, m), "next_p": zero3, "next_n": zero3,
+                    "next_roughness": dr.zeros(mi.Float, m), "next_albedo_diffuse": dr.zeros(mi.Spectrum, m),
+                    "next_albedo_specular": dr.zeros(mi.Spectrum, m), "next_Le": dr.zeros(mi.Spectrum, m)}
+        take = lambda x: dr.gather(type(x), x, lane)  # noqa: E731
+        first = {"weighted": nxt["emitted"], "full": nxt["emitted_raw"]}.get(target)
+        Le = dr.zeros(mi.Spectrum, m) if first is None else take(first)
+        return {"next_query": take(nxt["query"]), "next_p": mi.Vector3f(take(nxt["p"])), "next_n": take(nxt["n"]),
+                "next_roughness": take(nxt["roughness"]), "next_albedo_diffuse": take(nxt["albedo_diffuse"]),
+                "next_albedo_specular": take(nxt["albedo_specular"]),
+                "next_Le": dr.select(beta > 0, Le / beta, 0.0)}
 
 
 class LaneRNG:

@@ -27,8 +27,14 @@ import difflib
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-# Fields a method may ask the tracer to record at training vertices (see Records).
-RECORD_FIELDS = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "bounce", "sample_index"})
+# Fields a method may ask the tracer to record at training vertices (see Records). A guide that
+# declares no fields gets the basic ones.
+BASIC_RECORD_FIELDS = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "bounce", "sample_index"})
+# Properties of the vertex x_{k+1} that the record's ray hit (for radiance caches, DF's NRC).
+NEXT_VERTEX_FIELDS = frozenset({"next_query", "next_p", "next_n", "next_roughness", "next_albedo_diffuse",
+                                "next_albedo_specular", "next_Le"})
+RECORD_FIELDS = BASIC_RECORD_FIELDS | NEXT_VERTEX_FIELDS | frozenset(
+    {"beta", "pdf_bsdf", "pdf_guide", "roughness", "albedo_diffuse", "albedo_specular", "Ls_nee"})
 
 
 class ConfigError(ValueError):
@@ -56,11 +62,23 @@ class GuideVertex:
 
 @dataclass
 class Records:
-    """Training records of one pass: one row per guided, non-delta vertex whose path went on.
+    """Training records of one pass: one row per guided, non-delta vertex x_k whose path went on.
 
     ``Li`` is the incident radiance estimate arriving along ``wo`` (RGB), *not* divided by ``pdf``;
     ``pdf`` is the mixture pdf that produced ``wo``; ``bsdf_cos`` is f(wi, wo)·|cos| (RGB). Fields a
     method did not ask for are None. ``counts`` says how many candidate records were dropped and why.
+
+    Optional fields: ``beta`` is the throughput after sampling wo (β_{k+1}, before Russian roulette,
+    so ``Li * beta`` is the record's contribution to its pixel sample); ``pdf_bsdf`` / ``pdf_guide``
+    are the two mixture components at wo (``pdf_guide`` 0 for unguided sampling); ``roughness`` is
+    the BSDF's "alpha" attribute (0 where it has none); ``albedo_diffuse`` / ``albedo_specular`` are
+    the BSDF's diffuse and specular reflectance (0 where it has none); ``Ls_nee`` is the NEE radiance
+    found *at* x_k divided by β_k (it belongs to x_k's outgoing radiance, never to ``Li``).
+    ``next_*`` describe the vertex x_{k+1} that wo hit: ``next_query`` is True where it is a surface
+    with a smooth lobe (False for misses, delta-only surfaces and paths stopped by Russian roulette),
+    ``next_Le`` its emission as ``record_target`` counts it, divided by β_{k+1} (so Li = next_Le +
+    what came after), and position, shading normal, roughness and albedos as above. ``sample_index``
+    is the lane: pixel ``sample_index // spp`` in row-major order.
     """
     p: Any = None
     n: Any = None
@@ -71,6 +89,20 @@ class Records:
     Li: Any = None
     bounce: Any = None
     sample_index: Any = None
+    beta: Any = None
+    pdf_bsdf: Any = None
+    pdf_guide: Any = None
+    roughness: Any = None
+    albedo_diffuse: Any = None
+    albedo_specular: Any = None
+    Ls_nee: Any = None
+    next_query: Any = None
+    next_p: Any = None
+    next_n: Any = None
+    next_roughness: Any = None
+    next_albedo_diffuse: Any = None
+    next_albedo_specular: Any = None
+    next_Le: Any = None
     size: int = 0
     spp: int = 0            # samples per pixel of the pass that produced the records
     counts: dict = dataclasses.field(default_factory=dict)
@@ -134,7 +166,15 @@ class Guide:
         """Called once before the first pass with the scene and its ``harness.analysis.SceneReport``
         (bounds, lobes, emitters), e.g. to set up a spatial structure over the scene bounds."""
 
-    def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active) -> GuideVertex:
+    #: A constant BSDF-selection probability, or None when it varies per query. When set, the tracer
+    #: chooses the strategy *before* calling :meth:`vertex` and passes ``pick`` (True: the guide's
+    #: direction will be used); the guide then needs ``pdf_wo`` only on picked lanes and ``pdf_bsdf``
+    #: only on the others, which lets a conditional model run once per lane (DF's φ-network).
+    @property
+    def fixed_bsdf_fraction(self):
+        return None
+
+    def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
         """All guide quantities of one vertex batch. The default composes the three methods below;
         a host guide overrides it to answer with one batched model evaluation."""
         wo, pdf_wo = self.sample(query, u2, active)

@@ -70,7 +70,7 @@ class TorchLobeGuide(LobeGuide):
     name = "test-lobe-torch"
     host = True
 
-    def vertex(self, query, u2, wo_bsdf, wo_nee, active):
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
         import torch
         c, k = self.config, self.config.exponent
         self.batch_sizes = getattr(self, "batch_sizes", []) + [dr.width(u2)]
@@ -108,6 +108,25 @@ class TorchLobeGuide(LobeGuide):
                            wo=mi.Vector3f(to_mi(wo[:, 0]), to_mi(wo[:, 1]), to_mi(wo[:, 2])),
                            pdf_wo=to_mi(pdf(wo)), pdf_bsdf=to_mi(pdf(vec(wo_bsdf))),
                            pdf_nee=to_mi(pdf(vec(wo_nee))))
+
+
+class PickingTorchLobeGuide(TorchLobeGuide):
+    """Declares a fixed alpha, so the tracer chooses the strategy first and passes ``pick``; the
+    pdf the tracer must not use on a lane (pdf_wo where not picked, pdf_bsdf where picked) is
+    poisoned with -1e30, so any use of it would show in the image."""
+    name = "test-lobe-torch-picking"
+
+    @property
+    def fixed_bsdf_fraction(self):
+        return self.config.alpha
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
+        assert pick is not None
+        self.picked = getattr(self, "picked", 0) + int(dr.count(pick)[0])
+        g = super().vertex(query, u2, wo_bsdf, wo_nee, active)
+        g.pdf_wo = dr.select(pick, g.pdf_wo, -1e30)
+        g.pdf_bsdf = dr.select(pick, -1e30, g.pdf_bsdf)
+        return g
 
 
 class LearnedLobeGuide(LobeGuide):

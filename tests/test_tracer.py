@@ -8,7 +8,7 @@ import pytest
 
 from harness import scenes
 from harness.tracer import Tracer, TracerConfig, native_render
-from guides import LobeGuide, TorchLobeGuide
+from guides import LobeGuide, PickingTorchLobeGuide, TorchLobeGuide
 from stats import assert_unbiased, pass_stats
 
 RES = 32
@@ -61,6 +61,15 @@ def test_guided_megakernel_equals_wavefront_and_host_guide():
     samples = RES * RES * 8
     assert len(host_guide.batch_sizes) >= 2
     assert all(0 < b < samples for b in host_guide.batch_sizes)
+
+
+def test_fixed_alpha_guides_get_the_strategy_choice_first():
+    s = scene("cornell-glossy")
+    plain = Tracer(s, TracerConfig(compaction="off"), TorchLobeGuide()).render_pass(8, 3)
+    guide = PickingTorchLobeGuide()
+    picking = Tracer(s, TracerConfig(compaction="off"), guide).render_pass(8, 3)
+    assert guide.picked > 1000 and np.all(np.isfinite(picking.image))
+    assert np.abs(picking.image - plain.image).max() <= 1e-4 * (1 + np.abs(plain.image).max())
 
 
 # ---- unbiasedness against native references ----------------------------------------------------------
@@ -225,3 +234,35 @@ def test_directly_visible_environment_matches_native(tmp_path, execution):
     ours = Tracer(s, TracerConfig(execution=execution, compaction="off")).render_pass(8, 4)
     assert abs(ref[0, 0, 0] - 0.8) < 1e-3  # a corner pixel sees only the environment
     assert np.abs(ours.image - ref).max() <= 1e-4
+
+
+def test_optional_record_fields_chain_consistently():
+    """Li_k = next_Le_k + Ls_nee_{k+1} + bsdf_cos_{k+1}·Li_{k+1}/pdf_{k+1} for consecutive records of
+    one path (the identity radiance caches rely on), next_p is the next record's position, the
+    mixture pdf is alpha·pdf_bsdf + (1-alpha)·pdf_guide and beta·Li is the pixel contribution."""
+    from methods.base import RECORD_FIELDS
+
+    class All(LobeGuide):
+        record_fields = RECORD_FIELDS
+    guide = All()
+    rec = Tracer(scene("cornell-glossy"), TracerConfig(russian_roulette=False), guide).render_pass(
+        4, 3, collect=True).records
+    r = rec.numpy()
+    assert rec.size > 1000 and set(r) == set(RECORD_FIELDS)
+    alpha = guide.config.alpha
+    assert np.allclose(r["pdf"], alpha * r["pdf_bsdf"] + (1 - alpha) * r["pdf_guide"], rtol=1e-4, atol=1e-6)
+    assert (r["roughness"] > 0).any() and (r["albedo_diffuse"] > 0).any()
+    key = {(int(s), int(b)): i for i, (s, b) in enumerate(zip(r["sample_index"], r["bounce"]))}
+    pairs = [(i, key[(s, b + 1)]) for (s, b), i in key.items() if (s, b + 1) in key]
+    assert len(pairs) > 500
+    i, j = np.array(pairs).T
+    assert r["next_query"][i].all()
+    assert np.allclose(r["next_p"][i], r["p"][j], atol=1e-4)
+    assert np.allclose(r["next_n"][i], r["n"][j], atol=1e-4)
+    assert np.allclose(r["next_roughness"][i], r["roughness"][j])
+    rhs = r["next_Le"][i] + r["Ls_nee"][j] + r["bsdf_cos"][j] * r["Li"][j] / r["pdf"][j][:, None]
+    assert np.allclose(r["Li"][i], rhs, rtol=2e-3, atol=1e-5)
+    assert (r["Ls_nee"] > 0).any() and (r["next_Le"] > 0).any()
+    # records whose next vertex was not traced or missed have no query
+    last = np.array([(s, b + 1) not in key for s, b in zip(r["sample_index"], r["bounce"])])
+    assert (~r["next_query"][last]).any()
