@@ -119,6 +119,18 @@ class Records:
         return out
 
 
+@dataclass
+class ImageGroup:
+    """The passes the runner accumulated under one ``image_group`` key (see :meth:`Guide.update`); the
+    frozen render passes form the last group. ``moments`` (only for guides with ``image_moments``):
+    (2, H, W, 3) per-pixel sums of the group's sample values and of their squares."""
+    key: Any
+    spp: int = 0
+    passes: int = 0
+    sum: Any = None         # (H, W, 3) sum over the group's passes of image·spp
+    moments: Any = None
+
+
 @dataclass(frozen=True)
 class GuideConfig:
     """Base of every method's configuration; YAML carries overrides of these fields only."""
@@ -182,8 +194,21 @@ class Guide:
                            pdf_bsdf=self.pdf(query, wo_bsdf, active), pdf_nee=self.pdf(query, wo_nee, active))
 
     def update(self, records: Records) -> dict:
-        """Learn from one training pass; returns statistics to log (may be empty)."""
+        """Learn from one training pass; returns statistics to log (may be empty). An ``image_group``
+        entry files the pass under that key for :meth:`combine_images` (e.g. its iteration)."""
         return {}
+
+    def observe_pass(self, image, spp) -> None:
+        """Called by the runner with every training pass's developed (H, W, 3) image, before
+        :meth:`update` gets its records (warm-up included), e.g. for a pixel estimate (VAPG)."""
+
+    #: True: the runner asks the tracer for per-pixel sample moments of every pass (ImageGroup.moments).
+    image_moments: ClassVar[bool] = False
+
+    def combine_images(self, groups: list) -> list | None:
+        """Weights of the :class:`ImageGroup` s (training groups in order, render passes last) in the
+        final image and at checkpoints; None (the default) is the equal-weight average of all passes."""
+        return None
 
     def end_training(self) -> dict:
         """Called once when the schedule stops training; the guide is frozen afterwards."""

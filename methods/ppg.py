@@ -22,6 +22,7 @@ float64. A child index of -1 marks a leaf slot.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,8 +100,15 @@ class DTreeForest:
         return np.bincount(self.tree_of, minlength=self.n_trees)
 
     # ---- build (spec §5.3) ----------------------------------------------------------------------------
-    def build(self) -> None:
-        """Bottom-up sums, level by level (children are always deeper than their parents), then S."""
+    def build(self, sqrt_leaves: bool = False) -> None:
+        """Bottom-up sums, level by level (children are always deeper than their parents), then S.
+
+        ``sqrt_leaves`` (vapg, spec §12.2): every leaf slot s first becomes sqrt(s·4^-d), the integral
+        of sqrt(density) over the cell, so the pdf follows the square root of the learned second moment."""
+        if sqrt_leaves:
+            leaf = self.child < 0
+            area = np.repeat((0.25 ** self.depth.astype(np.float64))[:, None], 4, axis=1)
+            self.sums[leaf] = np.sqrt(np.maximum(self.sums[leaf], 0.0) * area[leaf])
         parent_node, parent_slot = self._parents()
         for d in range(int(self.depth.max()), 1, -1):
             nodes = np.nonzero(self.depth == d)[0]
@@ -189,17 +197,58 @@ class DTreeForest:
                 break
         return node, slot, depth
 
-    def splat_nearest(self, tree: np.ndarray, uv: np.ndarray, value: np.ndarray, weight: np.ndarray) -> dict:
-        """Add value·weight to the leaf cell of every record; W += weight. Non-finite or non-positive
-        weights are dropped; a record with value <= 0 still counts toward W (spec §6.3). Returns counts."""
+    def splat(self, tree: np.ndarray, uv: np.ndarray, value: np.ndarray, weight: np.ndarray,
+              directional: str = "nearest") -> dict:
+        """Add value·weight to the trees ``tree`` at ``uv`` through the directional filter (spec §6.5:
+        ``nearest`` leaf cell or ``box``); W += weight. Non-finite or non-positive weights are dropped;
+        a record with value <= 0 still counts toward W (spec §6.3). Returns counts."""
         ok_w = np.isfinite(weight) & (weight > 0)
         self.weight += np.bincount(tree[ok_w], weights=weight[ok_w], minlength=self.n_trees)
         ok_e = ok_w & np.isfinite(value) & (value > 0)
-        node, slot, _ = self.locate(tree[ok_e], uv[ok_e])
+        energy = value[ok_e] * weight[ok_e]
+        if directional == "box":
+            cells, energy = self._box_cells(tree[ok_e], uv[ok_e], energy)
+        else:
+            node, slot, _ = self.locate(tree[ok_e], uv[ok_e])
+            cells = node * 4 + slot
         # bincount sums in float64 and is much faster than np.add.at
-        self.sums += np.bincount(node * 4 + slot, weights=value[ok_e] * weight[ok_e],
-                                 minlength=self.sums.size).reshape(-1, 4)
+        self.sums += np.bincount(cells, weights=energy, minlength=self.sums.size).reshape(-1, 4)
         return {"splatted": int(ok_e.sum()), "weight_only": int((ok_w & ~ok_e).sum()), "rejected": int((~ok_w).sum())}
+
+    def splat_nearest(self, tree, uv, value, weight) -> dict:
+        return self.splat(tree, uv, value, weight, "nearest")
+
+    def _box_cells(self, tree: np.ndarray, uv: np.ndarray, energy: np.ndarray):
+        """The directional box filter (spec §6.5): a square of the side h = 2^-d of the building-tree
+        leaf that holds ``uv``, centred on it, spread over every leaf cell it overlaps by area. The part
+        outside [0,1]^2 is lost (no wrap at the seam, no pole handling), as in the reference code.
+
+        Frontier expansion: (record, node) pairs descend level by level while the square overlaps the
+        child square; leaf slots receive energy·area(Q ∩ C)/h^2. Returns (cell ids node*4+slot, energies)."""
+        _, _, depth = self.locate(tree, uv)
+        h = 0.5 ** depth.astype(np.float64)
+        q_lo, q_hi = uv - h[:, None] / 2, uv + h[:, None] / 2
+        density = energy / (h * h)
+        rec = np.arange(len(tree))
+        node = self.root[tree].astype(np.int64)
+        n_lo = np.zeros((len(tree), 2))
+        size = np.ones(len(tree))
+        offset = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], np.float64)  # slot i: u half i & 1, v half i >> 1
+        cells, energies = [], []
+        while len(rec):
+            half = size / 2
+            c_lo = n_lo[:, None, :] + offset[None] * half[:, None, None]               # (M, 4, 2)
+            ext = np.clip(np.minimum(q_hi[rec, None, :], c_lo + half[:, None, None])
+                          - np.maximum(q_lo[rec, None, :], c_lo), 0.0, None)
+            area = ext[..., 0] * ext[..., 1]                                             # (M, 4)
+            child = self.child[node]
+            hit_leaf = (child < 0) & (area > 0)
+            k, slot = np.nonzero(hit_leaf)
+            cells.append(node[k] * 4 + slot)
+            energies.append(density[rec[k]] * area[k, slot])
+            k, slot = np.nonzero((child >= 0) & (area > 0))
+            rec, node, n_lo, size = rec[k], child[k, slot].astype(np.int64), c_lo[k, slot], half[k]
+        return np.concatenate(cells), np.concatenate(energies)
 
     # ---- pdf (host reference of the Dr.Jit version) --------------------------------------------------------
     def pdf_np(self, tree: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -377,6 +426,46 @@ class STree:
             node = np.where(inner, self.child[node, right.astype(np.int64)], node)
         return node, self.leaf_tree[node], size
 
+    def box_overlaps(self, x: np.ndarray, size: np.ndarray):
+        """The spatial box filter (spec §6.4): every leaf overlapping the box of edge ``size`` (N, 3)
+        centred on ``x`` (N, 3), with the overlapped share Vol(B ∩ L)/Vol(B) of the box. The part of
+        the box outside the cube is lost, not renormalised. Returns (record index, D-tree id, share).
+
+        Frontier expansion over the tree: (record, node) pairs with positive overlap descend one
+        level per step (each inner node splits its box at the midpoint of its axis)."""
+        b_lo, b_hi = x - size / 2, x + size / 2
+        vol = np.prod(size, axis=1)
+        rec = np.arange(len(x))
+        node = np.zeros(len(x), np.int64)
+        n_lo = np.repeat(self.lo[None].astype(np.float64), len(x), axis=0)
+        n_size = np.full((len(x), 3), self.extent)
+
+        def overlap(lo, sz, r):
+            return np.prod(np.clip(np.minimum(b_hi[r], lo + sz) - np.maximum(b_lo[r], lo), 0.0, None), axis=1)
+
+        keep = overlap(n_lo, n_size, rec) > 0
+        rec, node, n_lo, n_size = rec[keep], node[keep], n_lo[keep], n_size[keep]
+        out_rec, out_tree, out_share = [], [], []
+        while len(rec):
+            leaf = self.child[node, 0] < 0
+            out_rec.append(rec[leaf])
+            out_tree.append(self.leaf_tree[node[leaf]])
+            out_share.append(overlap(n_lo[leaf], n_size[leaf], rec[leaf]) / vol[rec[leaf]])
+            inner = ~leaf
+            rec, node, n_lo, n_size = rec[inner], node[inner], n_lo[inner], n_size[inner]
+            rows = np.arange(len(rec))
+            a = self.axis[node]
+            n_size = n_size.copy()
+            n_size[rows, a] *= 0.5
+            right_lo = n_lo.copy()
+            right_lo[rows, a] += n_size[rows, a]
+            rec = np.concatenate([rec, rec])
+            node = np.concatenate([self.child[node, 0], self.child[node, 1]]).astype(np.int64)
+            n_lo, n_size = np.concatenate([n_lo, right_lo]), np.concatenate([n_size, n_size])
+            keep = overlap(n_lo, n_size, rec) > 0
+            rec, node, n_lo, n_size = rec[keep], node[keep], n_lo[keep], n_size[keep]
+        return np.concatenate(out_rec), np.concatenate(out_tree).astype(np.int64), np.concatenate(out_share)
+
     def refine(self, weights: np.ndarray, threshold: float):
         """Split every leaf whose D-tree weight exceeds ``threshold`` until none does (depth-first over
         new children too). Returns (tree source ids for the new D-tree list, new weights scale)."""
@@ -444,19 +533,180 @@ def stree_threshold(c: float, k: int, spp_per_pass: int) -> int:
     return math.floor(c * math.sqrt(2 ** k * spp_per_pass / 4))
 
 
+# ---- pixel estimate (vapg ``full``, spec §12.3) and image combination (spec §11.3) ----------------------------
+def box_sum(a: np.ndarray, half_width: int, axis: int) -> np.ndarray:
+    """Sum over the window [i - W, i + W] along ``axis`` with clamp-to-edge borders (cumulative sums)."""
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (half_width + 1, half_width)
+    c = np.cumsum(np.pad(a, pad, mode="edge"), axis=axis)
+    n = a.shape[axis]
+    hi = np.take(c, np.arange(2 * half_width + 1, 2 * half_width + 1 + n), axis=axis)
+    lo = np.take(c, np.arange(n), axis=axis)
+    return hi - lo
+
+
+def pixel_filter_half_width(image: np.ndarray) -> int:
+    """W of :func:`pixel_estimate`: wider where many pixels are black (their estimate needs neighbours)."""
+    f_black = float(np.mean(np.all(image == 0, axis=2)))
+    b = 1.0 / (math.sqrt(1.0 - f_black) + 1e-3)
+    return max(1, min(int(3 * b), min(image.shape[:2]) - 1))
+
+
+def pixel_estimate(image: np.ndarray) -> np.ndarray:
+    """VAR's smoothed pixel estimate I_px of an (H, W, 3) mean image: three rounds of a separable box
+    sum of half-width W = max(1, min(int(3b), min(H, W) - 1)), b = 1/(sqrt(1 - f_black) + 1e-3)
+    (f_black: share of pixels with all channels exactly 0), normalised by (2W+1)^-6, plus 1e-3."""
+    image = np.asarray(image, np.float64)
+    w = pixel_filter_half_width(image)
+    out = image
+    for _ in range(3):
+        out = box_sum(box_sum(out, w, 0), w, 1)   # columns, then rows
+    return out * float(2 * w + 1) ** -6 + 1e-3
+
+
+# Rec. 709 luminance of linear RGB (Mitsuba's mi.luminance)
+LUMINANCE = np.array([0.212671, 0.715160, 0.072169])
+
+
+def iteration_variance(group) -> float:
+    """PPG's per-sample variance σ̂²_k of one iteration's image (spec §11.3): the sum over pixels of
+    min(lum(Σx² - (Σx)²/N), 10^4), divided by n_pixels·(N - 1); NaN when N < 2."""
+    if group.moments is None or group.spp < 2:
+        return float("nan")
+    s1, s2 = np.asarray(group.moments[0], np.float64), np.asarray(group.moments[1], np.float64)
+    per_pixel = np.minimum((s2 - s1 * s1 / group.spp) @ LUMINANCE, 1e4)
+    return float(per_pixel.sum() / (per_pixel.size * (group.spp - 1)))
+
+
+def combination_weights(groups, mode: str):
+    """Weights of the runner's image groups (one per iteration, the frozen render passes last) for
+    PPG's combinations; None means the harness's equal-weight accumulation (``all``).
+
+    ``discard``: the last group alone. ``inversevar``: the last <= 4 groups weighted by N_k/σ̂²_k (the
+    minimum-variance weights of iteration means); ``inversevar_code``: by 1/σ̂²_k as the PPG code does.
+    Groups with N < 2 or a non-finite variance get weight 0; if none is left, the last groups are
+    weighted by their spp."""
+    if mode == "all" or not groups:
+        return None
+    weights = np.zeros(len(groups))
+    if mode == "discard":
+        weights[-1] = 1.0
+        return weights.tolist()
+    last = np.arange(len(groups))[-4:]
+    n = np.array([groups[i].spp for i in last], np.float64)
+    var = np.array([iteration_variance(groups[i]) for i in last])
+    ok = np.isfinite(var) & (var >= 0)
+    score = np.where(ok, (n if mode == "inversevar" else 1.0) / np.maximum(np.where(ok, var, 1.0), 1e-300), 0.0)
+    if not ok.any():
+        score = n
+    weights[last] = score / score.sum()
+    return weights.tolist()
+
+
+# ---- learned BSDF-selection probability (spec §8) ------------------------------------------------------------
+class SelectionAdam:
+    """One logit θ per S-tree leaf (α = σ(θ), θ₀ = 0), trained with Adam on PPG's KL (or variance) loss.
+
+    Mini-batches as the spec's "rounds": the records of a pass are grouped by leaf, and round r takes
+    the r-th chunk of every leaf at once, so each leaf gets ceil(n_leaf/2) steps on pairs of records
+    (one step once the accumulated weight exceeds 1). Deviation: at most ``max_steps`` rounds per pass;
+    a leaf with more records than 2·max_steps takes proportionally larger chunks. State persists across
+    iterations and is copied to both children of a split (:meth:`take`)."""
+    LR, BETA1, BETA2, EPS, L2, THETA_MAX = 0.01, 0.9, 0.999, 1e-8, 0.01, 20.0
+    ALPHA_MIN = 2e-9  # α in [2e-9, 1 - 2e-9]: the mixture must cover D-tree holes (pitfalls B5)
+
+    def __init__(self, n_trees: int, loss: str = "kl", max_steps: int = 256):
+        self.exponent = 1.0 if loss == "kl" else 2.0
+        self.max_steps = max_steps
+        self.theta, self.m, self.v = np.zeros(n_trees), np.zeros(n_trees), np.zeros(n_trees)
+        self.t = np.zeros(n_trees, np.int64)
+        self.grad, self.acc = np.zeros(n_trees), np.zeros(n_trees)   # mini-batch Σ g·w and Σ w
+
+    FIELDS = ("theta", "m", "v", "t", "grad", "acc")
+
+    def take(self, source: np.ndarray) -> None:
+        for name in self.FIELDS:
+            setattr(self, name, getattr(self, name)[source].copy())
+
+    @classmethod
+    def sigmoid(cls, theta):
+        return np.clip(1.0 / (1.0 + np.exp(-theta)), cls.ALPHA_MIN, 1.0 - cls.ALPHA_MIN)
+
+    def alpha(self) -> np.ndarray:
+        return self.sigmoid(self.theta)
+
+    def train(self, leaf, product, p_bsdf, p_guide, pdf, weight) -> int:
+        """Records (their nearest leaf, product P > 0, p_b, p_g at wo, the pdf that drew wo, weight);
+        returns the number of Adam steps taken."""
+        n_trees = len(self.theta)
+        counts = np.bincount(leaf, minlength=n_trees)
+        order = np.argsort(leaf, kind="stable")
+        rank = np.empty(len(leaf), np.int64)
+        rank[order] = np.arange(len(leaf)) - (np.cumsum(counts) - counts)[leaf[order]]
+        steps = np.minimum((counts + 1) // 2, self.max_steps)
+        chunk = rank * steps[leaf] // np.maximum(counts[leaf], 1)
+        by = np.lexsort((leaf, chunk))
+        bounds = np.searchsorted(chunk[by], np.arange(int(chunk.max(initial=-1)) + 2))
+        taken = 0
+        for c in range(len(bounds) - 1):
+            idx = by[bounds[c]:bounds[c + 1]]
+            lf, th = leaf[idx], self.theta[leaf[idx]]
+            a = self.sigmoid(th)
+            q = a * p_bsdf[idx] + (1 - a) * p_guide[idx]
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                r = (product[idx] / q) ** self.exponent
+                g = -r * (p_bsdf[idx] - p_guide[idx]) / pdf[idx] * a * (1 - a) + self.L2 * th
+            w = np.where(np.isfinite(g), weight[idx], 0.0)
+            self.grad += np.bincount(lf, weights=np.where(w > 0, g, 0.0) * w, minlength=n_trees)
+            self.acc += np.bincount(lf, weights=w, minlength=n_trees)
+            s = np.nonzero(self.acc > 1)[0]
+            if len(s):
+                self._adam(s)
+                taken += len(s)
+        return taken
+
+    def _adam(self, s) -> None:
+        g = self.grad[s] / self.acc[s]
+        self.t[s] += 1
+        self.m[s] = self.BETA1 * self.m[s] + (1 - self.BETA1) * g
+        self.v[s] = self.BETA2 * self.v[s] + (1 - self.BETA2) * g * g
+        lr = self.LR * np.sqrt(1 - self.BETA2 ** self.t[s]) / (1 - self.BETA1 ** self.t[s])
+        self.theta[s] = np.clip(self.theta[s] - lr * self.m[s] / (np.sqrt(self.v[s]) + self.EPS),
+                                -self.THETA_MAX, self.THETA_MAX)
+        self.grad[s], self.acc[s] = 0.0, 0.0
+
+
 # ---- the guide -----------------------------------------------------------------------------------------------
 from methods.base import ConfigError, Guide, GuideConfig, GuideVertex  # noqa: E402
+
+DISTRIBUTIONS = ("radiance", "simple", "full")
+SPATIAL_FILTERS = ("stochastic", "box", "nearest")
+DIRECTIONAL_FILTERS = ("box", "nearest")
+SELECTIONS = ("fixed", "learned")
+SELECTION_LOSSES = ("kl", "var")
+COMBINATIONS = ("all", "discard", "inversevar", "inversevar_code")
+FIREFLY_BETA_PDF = 1e-4  # spec §6.2: L_c only where β_{k+1,c}·p > 1e-4 (PPG commit 368a449)
+
+
+def _choice(key, value, allowed):
+    if value not in allowed:
+        raise ConfigError(f"{key} must be one of {', '.join(allowed)}, got '{value}'")
 
 
 @dataclass(frozen=True)
 class PPGConfig(GuideConfig):
-    """Defaults: the spec's practical preset (§2), with the filters not yet implemented marked."""
+    """Defaults: the spec's practical preset (§2) with a fixed α (the paper preset sets 0.3)."""
     spatial_threshold: float = 4000.0   # c: a leaf splits when its iteration weight > c·sqrt(2^k·spp/4)
     rho: float = 0.01                   # D-tree split share
     max_depth: int = MAX_DEPTH          # D-tree depth cap
-    bsdf_fraction: float = 0.5          # alpha, fixed (the paper preset sets 0.3)
-    spatial_filter: str = "stochastic"  # stochastic (box jitter of the record position) | nearest
-    directional_filter: str = "nearest"  # nearest (box: not yet implemented)
+    bsdf_fraction: float = 0.5          # alpha with selection = fixed
+    selection: str = "fixed"            # fixed (bsdf_fraction) | learned (per S-tree leaf, Adam, spec §8)
+    selection_loss: str = "kl"          # learned selection: kl | var (exponent 1 | 2 of P/q)
+    selection_max_steps: int = 256      # learned selection: at most this many Adam steps per leaf and pass
+    distribution: str = "radiance"      # splatted target: radiance (ppg) | simple | full (vapg, spec §12)
+    spatial_filter: str = "stochastic"  # stochastic (jitter within the record's leaf box) | box | nearest
+    directional_filter: str = "box"     # box (square of the receiving leaf's size) | nearest
+    combination: str = "all"            # all (harness equal weight) | discard | inversevar | inversevar_code
     seed: int = 0                       # seeds the spatial-filter jitter
 
     def __post_init__(self):
@@ -468,11 +718,12 @@ class PPGConfig(GuideConfig):
             raise ConfigError(f"max_depth must be in [1, {MAX_DEPTH}], got {self.max_depth}")
         if not 0 < self.bsdf_fraction < 1:
             raise ConfigError(f"bsdf_fraction must be in (0, 1), got {self.bsdf_fraction}")
-        if self.spatial_filter not in ("stochastic", "nearest"):
-            raise ConfigError(f"spatial_filter must be stochastic or nearest, got '{self.spatial_filter}'")
-        if self.directional_filter != "nearest":
-            raise ConfigError(f"directional_filter must be nearest (box is not implemented yet), "
-                              f"got '{self.directional_filter}'")
+        if not self.selection_max_steps >= 1:
+            raise ConfigError(f"selection_max_steps must be >= 1, got {self.selection_max_steps}")
+        for key, allowed in (("selection", SELECTIONS), ("selection_loss", SELECTION_LOSSES),
+                             ("distribution", DISTRIBUTIONS), ("spatial_filter", SPATIAL_FILTERS),
+                             ("directional_filter", DIRECTIONAL_FILTERS), ("combination", COMBINATIONS)):
+            _choice(key, getattr(self, key), allowed)
 
 
 class PPG(Guide):
@@ -484,97 +735,212 @@ class PPG(Guide):
     as many passes as the last finished one (their noise is then no worse), else discarded."""
     Config = PPGConfig
     name = "ppg"
-    record_fields = frozenset({"p", "wo", "pdf", "Li"})
+    record_fields = frozenset({"p", "wo", "pdf", "Li", "beta", "bsdf_cos", "pdf_guide"})
 
     def __init__(self, config=None, **overrides):
         super().__init__(config, **overrides)
+        c = self.config
+        fields = set(PPG.record_fields)
+        if c.distribution != "radiance":
+            fields.add("sample_index")          # the pixel of the record, for I_px (and the α loss)
+        if c.selection == "learned":
+            fields.add("pdf_bsdf")
+        self.record_fields = frozenset(fields)
+        self.image_moments = c.combination.startswith("inversevar")
         self.stree = None
         self.sampling = None
         self.building = None
+        self.selection = None
         self.iteration = 0
         self.passes_in_iteration = 0
         self.passes_last_built = 0
         self.built = False
+        self.fallback = False                   # BSDF sampling only (no finite scene bounds)
         self._device = None
-        self._rng = np.random.default_rng(self.config.seed)
-        self.stats = {"records": 0, "splatted": 0, "rejected": 0, "builds": 0}
+        self._estimate = None                   # I_px (H*W, 3) for vapg, None before the first
+        self._image_sum, self._image_spp = None, 0
+        self._rng = np.random.default_rng(c.seed)
+        self.build_seconds = []
+        self.stats = {"records": 0, "splatted": 0, "rejected": 0, "builds": 0, "selection_steps": 0}
 
     def prepare(self, scene, analysis=None) -> None:
         import mitsuba as mi
         box = scene.bbox()
         lo, hi = np.array([float(c) for c in box.min]), np.array([float(c) for c in box.max])
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            import sys
-            print("warning: ppg: scene bounds are not finite; guiding falls back to BSDF sampling", file=sys.stderr)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
+            warnings.warn(f"{self.name}: scene bounds are not finite; guiding falls back to BSDF sampling",
+                          RuntimeWarning, stacklevel=2)
+            self.fallback = True
             lo, hi = np.zeros(3), np.ones(3)
         self.stree = STree.over_box(lo, hi)
         self.building = DTreeForest.single_node(1).reset(self.config.rho, self.config.max_depth)
         self.sampling = DTreeForest.single_node(1)
         self.sampling.build()
+        self.selection = SelectionAdam(1, self.config.selection_loss, self.config.selection_max_steps)
         self._upload(mi)
 
     # ---- training ----------------------------------------------------------------------------------------
+    def observe_pass(self, image, spp) -> None:
+        """The training passes' images, accumulated for the pixel estimate of vapg's targets."""
+        if self.config.distribution == "radiance":
+            return
+        image = np.asarray(image, np.float64) * spp
+        self._image_sum = image if self._image_sum is None else self._image_sum + image
+        self._image_spp += spp
+
     def update(self, records) -> dict:
-        import drjit as dr
         import mitsuba as mi
-        if records.size:
-            r = records.numpy()
-            # spec §6.2/§13: reject records with p <= 0 or non-finite/negative radiance (not even W counts)
-            valid = (np.all(np.isfinite(r["Li"]), axis=1) & np.all(r["Li"] >= 0, axis=1)
-                     & np.isfinite(r["pdf"]) & (r["pdf"] > 0))
-            value = np.where(valid, r["Li"].mean(axis=1) / np.where(valid, r["pdf"], 1.0), 0.0)
-            weight = valid.astype(np.float64)
-            st = self._device[0]
-            x = records.p
-            if self.config.spatial_filter == "stochastic":  # jitter within the record's own leaf box
-                _, size = device_stree_lookup(mi, dr, st, x, True, with_size=True)
-                xi = mi.Vector3f(self._rng.random((3, records.size)).astype(np.float32))
-                x = mi.Point3f(x + size * (xi - 0.5))
-            tree = np.array(device_stree_lookup(mi, dr, st, x, True)).astype(np.int64)
-            counts = self.building.splat_nearest(tree, dir_to_square_np(r["wo"].astype(np.float64)), value, weight)
-            self.stats["records"] += int(records.size)
-            self.stats["splatted"] += counts["splatted"]
-            self.stats["rejected"] += counts["rejected"]
+        group = self.iteration                  # the iteration that rendered this pass
+        if records.size and not self.fallback:
+            self._train(records)
+            self._upload_alpha(mi)
         self.passes_in_iteration += 1
         self._spp = records.spp or 1
         if self.passes_in_iteration >= 2 ** self.iteration:
             self._finish_iteration()
-        return {"iteration": self.iteration, "leaves": int((self.stree.child[:, 0] < 0).sum())}
+        return {"iteration": self.iteration, "image_group": group,
+                "leaves": int((self.stree.child[:, 0] < 0).sum())}
+
+    def _train(self, records) -> None:
+        import drjit as dr
+        import mitsuba as mi
+        c = self.config
+        r = {k: v.astype(np.float64) if v.dtype.kind == "f" else v for k, v in records.numpy().items()}
+        pdf, beta, fcos = r["pdf"], r["beta"], r["bsdf_cos"]
+        acc = r["Li"] * beta                     # radiance accumulated after the record (spec §6.1)
+        # spec §6.2/§13: reject p <= 0 and non-finite or negative acc or f·cos (not even W counts)
+        valid = (np.all(np.isfinite(acc) & (acc >= 0), axis=1) & np.all(np.isfinite(fcos) & (fcos >= 0), axis=1)
+                 & np.isfinite(pdf) & (pdf > 0))
+        pdf = np.where(valid, pdf, 1.0)
+        acc, fcos = np.where(valid[:, None], acc, 0.0), np.where(valid[:, None], fcos, 0.0)
+        # anti-firefly (§6.2): L_c = acc_c/β_c only where β_c·p > 1e-4 (a negligible prefix·BSDF)
+        radiance = np.where((beta * pdf[:, None] > FIREFLY_BETA_PDF) & valid[:, None], r["Li"], 0.0)
+        relative = None
+        if c.distribution != "radiance":
+            estimate = 0.5 if self._estimate is None else self._estimate[r["sample_index"] // (records.spp or 1)]
+            relative = np.mean(acc * pdf[:, None] / estimate, axis=1)   # this vertex's share of its pixel
+        target = self._target(r, radiance, fcos, relative, pdf)
+        with np.errstate(over="ignore", invalid="ignore"):
+            value = np.where(valid, target / pdf, 0.0)
+        weight = valid.astype(np.float64)
+        uv = dir_to_square_np(r["wo"])
+        st = self._device[0]
+        own = None
+        if c.spatial_filter == "box":
+            keep = np.nonzero(valid)[0]
+            x = r["p"][keep]
+            _, _, size = self.stree.lookup(x)
+            rec, tree, share = self.stree.box_overlaps(x, size)
+            self.building.splat(tree, uv[keep][rec], value[keep][rec], share, c.directional_filter)
+        else:
+            x = records.p
+            if c.spatial_filter == "stochastic":  # jitter within the record's own leaf box
+                own, size = device_stree_lookup(mi, dr, st, x, True, with_size=True)
+                xi = mi.Vector3f(self._rng.random((3, records.size)).astype(np.float32))
+                x = mi.Point3f(x + size * (xi - 0.5))
+            tree = np.array(device_stree_lookup(mi, dr, st, x, True)).astype(np.int64)
+            own = tree if c.spatial_filter == "nearest" else own
+            self.building.splat(tree, uv, value, weight, c.directional_filter)
+        self.stats["records"] += int(records.size)
+        self.stats["splatted"] += int(np.sum(valid & np.isfinite(value) & (value > 0)))
+        self.stats["rejected"] += int(np.sum(~valid))
+        if c.selection == "learned" and self.built:
+            if own is None:
+                own = device_stree_lookup(mi, dr, st, records.p, True)
+            product = np.mean(radiance * fcos, axis=1) if relative is None else relative
+            ok = valid & np.isfinite(product) & (product > 0)
+            self.stats["selection_steps"] += self.selection.train(
+                np.array(own).astype(np.int64)[ok], product[ok], r["pdf_bsdf"][ok], r["pdf_guide"][ok], pdf[ok],
+                weight[ok])
+
+    def _target(self, r, radiance, fcos, relative, pdf):
+        """The value whose integral the tree learns, before the division by p (spec §6.3, §12.1)."""
+        if self.config.distribution == "radiance":
+            return radiance.mean(axis=1)
+        # MIS compensation m = p_g/p, skipped before the first build and in guide holes
+        m = np.where(self.built & (r["pdf_guide"] > 0), r["pdf_guide"] / pdf, 1.0)
+        if self.config.distribution == "simple":
+            return (np.mean(fcos * radiance, axis=1) * m) ** 2
+        return (relative * m) ** 2
 
     def end_training(self) -> dict:
         if self.passes_in_iteration and self.passes_in_iteration >= self.passes_last_built:
             self._finish_iteration(start_next=False)
+        if not self.built and not self.fallback:
+            warnings.warn(f"{self.name}: no training record carried energy; guiding falls back to BSDF sampling",
+                          RuntimeWarning, stacklevel=2)
         return dict(self.stats)
 
     def _finish_iteration(self, start_next: bool = True) -> None:
+        import time
+
         import mitsuba as mi
-        self.building.build()
+        t0 = time.perf_counter()
+        self.building.build(sqrt_leaves=self.config.distribution != "radiance")
         self.sampling = self.building
-        self.built = True
+        # an iteration without energy (no records, black scene) leaves BSDF sampling in force
+        energy = float(self.sampling.total.sum())
+        self.built = self.built or (np.isfinite(energy) and energy > 0 and not self.fallback)
         self.stats["builds"] += 1
         self.passes_last_built = self.passes_in_iteration
         self.iteration += 1
         self.passes_in_iteration = 0
+        if self._image_spp:
+            self._estimate = pixel_estimate(self._image_sum / self._image_spp).reshape(-1, 3)
         if start_next:
             threshold = stree_threshold(self.config.spatial_threshold, self.iteration, self._spp)
             source, scale = self.stree.refine(self.sampling.weight, threshold)
             leaves = np.nonzero(self.stree.child[:, 0] < 0)[0]
-            used = self.stree.leaf_tree[leaves]
-            self.sampling = take_trees(self.sampling, source[used])
-            self.sampling.weight = self.sampling.weight * scale[used]
+            used = source[self.stree.leaf_tree[leaves]]
+            self.sampling = take_trees(self.sampling, used)
+            self.sampling.weight = self.sampling.weight * scale[self.stree.leaf_tree[leaves]]
+            self.selection.take(used)
             self.stree.leaf_tree[leaves] = np.arange(len(used), dtype=np.int32)
             self.building = self.sampling.reset(self.config.rho, self.config.max_depth)
         self._upload(mi)
+        self.build_seconds.append(time.perf_counter() - t0)
 
     def _upload(self, mi) -> None:
         import drjit as dr
         self._device = (self.stree.to_device(mi), self.sampling.to_device(mi, dr))
         dr.eval(self._device[0]["axis"], self._device[0]["child"], self._device[0]["leaf_tree"],
                 self._device[1].share, self._device[1].child, self._device[1].root, self._device[1].nonempty)
-        # alpha as an evaluated array: a Python float would be baked into the kernel (and recompile)
-        self._alpha = dr.opaque(mi.Float, self.config.bsdf_fraction if self.built else 1.0)
+        self._upload_alpha(mi)
+
+    def _upload_alpha(self, mi) -> None:
+        """α as evaluated arrays: a Python float would be baked into the kernel (and recompile). Learned
+        α is one value per D-tree, gathered by leaf; 1 (BSDF sampling) everywhere until the first build."""
+        import drjit as dr
+        if self.config.selection == "learned":
+            alpha = self.selection.alpha() if self.built else np.ones(self.sampling.n_trees)
+            self._alpha = mi.Float(alpha.astype(np.float32))
+            dr.eval(self._alpha)
+        else:
+            self._alpha = dr.opaque(mi.Float, self.config.bsdf_fraction if self.built else 1.0)
+
+    def combine_images(self, groups):
+        return combination_weights(groups, self.config.combination)
+
+    def summary(self) -> dict:
+        """Tree sizes and host bytes (for ``bench method``)."""
+        f_bytes = lambda f: sum(getattr(f, k).nbytes for k in ("sums", "child", "tree_of", "depth", "root",  # noqa: E731
+                                                               "total", "weight"))
+        st = self.stree
+        return {"stree_nodes": int(len(st.axis)), "stree_leaves": int((st.child[:, 0] < 0).sum()),
+                "dtree_nodes_sampling": int(len(self.sampling.sums)), "dtree_nodes_building": int(len(self.building.sums)),
+                "bytes_stree": int(st.axis.nbytes + st.child.nbytes + st.leaf_tree.nbytes),
+                "bytes_dtrees": int(f_bytes(self.sampling) + f_bytes(self.building)),
+                "bytes_selection": int(sum(getattr(self.selection, k).nbytes for k in SelectionAdam.FIELDS)),
+                "build_ms": [round(1e3 * s, 2) for s in self.build_seconds]}
 
     # ---- guiding (pure Dr.Jit: runs inside the tracer's megakernel) --------------------------------------------
+    def _alpha_at(self, tree, active):
+        import drjit as dr
+        import mitsuba as mi
+        if self.config.selection == "learned":
+            return dr.gather(mi.Float, self._alpha, tree, active)
+        return self._alpha
+
     def vertex(self, query, u2, wo_bsdf, wo_nee, active) -> GuideVertex:
         import drjit as dr
         import mitsuba as mi
@@ -584,10 +950,14 @@ class PPG(Guide):
         wo = square_to_dir(mi, dr, uv)
         pdf_bsdf = device_pdf(mi, dr, forest, tree, dir_to_square(mi, dr, wo_bsdf), active)
         pdf_nee = device_pdf(mi, dr, forest, tree, dir_to_square(mi, dr, wo_nee), active)
-        return GuideVertex(alpha=self._alpha, wo=wo, pdf_wo=pdf_wo,
+        return GuideVertex(alpha=self._alpha_at(tree, active), wo=wo, pdf_wo=pdf_wo,
                            pdf_bsdf=pdf_bsdf, pdf_nee=pdf_nee)
 
     def bsdf_fraction(self, query, active):
+        import drjit as dr
+        import mitsuba as mi
+        if self.config.selection == "learned":
+            return self._alpha_at(device_stree_lookup(mi, dr, self._device[0], query.p, active), active)
         return self._alpha
 
     def sample(self, query, u2, active):
@@ -604,3 +974,15 @@ class PPG(Guide):
         st, forest = self._device
         tree = device_stree_lookup(mi, dr, st, query.p, active)
         return device_pdf(mi, dr, forest, tree, dir_to_square(mi, dr, wo), active)
+
+
+@dataclass(frozen=True)
+class VAPGConfig(PPGConfig):
+    """vapg = PPG with the variance-aware ``full`` target (Rath et al. 2020's recommendation, spec §12)."""
+    distribution: str = "full"
+
+
+class VAPG(PPG):
+    """Variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment."""
+    Config = VAPGConfig
+    name = "vapg"

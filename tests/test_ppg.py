@@ -54,28 +54,68 @@ def test_take_trees_copies_topology_and_energy():
 
 
 def test_bad_options_fail_naming_the_key():
-    for key, value in (("rho", 0.0), ("bsdf_fraction", 1.0), ("spatial_threshold", -1.0),
-                       ("spatial_filter", "gauss"), ("max_depth", 40)):
+    for key, value in (("rho", 0.0), ("bsdf_fraction", 1.0), ("bsdf_fraction", 0.0), ("spatial_threshold", -1.0),
+                       ("spatial_filter", "gauss"), ("max_depth", 40), ("distribution", "product"),
+                       ("directional_filter", "tent"), ("combination", "last"), ("selection", "kl"),
+                       ("selection_loss", "l1"), ("selection_max_steps", 0)):
         with pytest.raises(ConfigError, match=key):
             ppg.PPG(**{key: value})
+
+
+def records(n, Li, pdf=None, beta=None, bsdf_cos=None, p=None, wo=None, pdf_guide=None, pdf_bsdf=None,
+            sample_index=None, spp=4):
+    """Hand-made training records with every field PPG and VAPG read ((N, 3) arrays for RGB)."""
+    ones3 = np.ones((n, 3), np.float32)
+    f = lambda a, d: np.asarray(d if a is None else a, np.float32)  # noqa: E731
+    return Records(p=mi.Point3f(f(p, np.zeros((n, 3))).T), wo=mi.Vector3f(f(wo, np.tile([0, 0, 1.0], (n, 1))).T),
+                   pdf=mi.Float(f(pdf, np.ones(n))), Li=mi.Color3f(f(Li, ones3).T), beta=mi.Color3f(f(beta, ones3).T),
+                   bsdf_cos=mi.Color3f(f(bsdf_cos, ones3).T), pdf_guide=mi.Float(f(pdf_guide, np.zeros(n))),
+                   pdf_bsdf=mi.Float(f(pdf_bsdf, np.ones(n))),
+                   sample_index=mi.UInt32(np.zeros(n, np.uint32) if sample_index is None else sample_index),
+                   size=n, spp=spp)
 
 
 def test_bad_records_are_rejected_counted_and_never_reach_the_tree():
     s, _ = scenes.load("cornell-box", 8, 8)
     guide = ppg.PPG()
     guide.prepare(s)
-    n = 8
-    Li = np.ones((3, n), np.float32)
-    Li[0, 0], Li[1, 1], Li[2, 2], Li[0, 3] = np.nan, np.inf, -1.0, 1e30
-    pdf = np.ones(n, np.float32)
+    n = 10
+    Li = np.ones((n, 3))
+    Li[0, 0], Li[1, 1], Li[2, 2], Li[3, 0] = np.nan, np.inf, -1.0, 1e30
+    pdf = np.ones(n)
     pdf[4] = 0.0
-    rec = Records(p=mi.Point3f(np.zeros((3, n), np.float32)), wo=mi.Vector3f(np.tile([[0], [0], [1.0]], n).astype(np.float32)),
-                  pdf=mi.Float(pdf), Li=mi.Color3f(Li), size=n, spp=4)
-    guide.update(rec)
-    assert guide.stats["rejected"] == 4                   # NaN, Inf, negative, zero pdf
+    fcos = np.ones((n, 3))
+    fcos[5, 1], fcos[6, 2] = np.nan, -0.5
+    guide.update(records(n, Li, pdf, bsdf_cos=fcos))
+    assert guide.stats["rejected"] == 6                   # NaN, Inf, negative Li; zero pdf; NaN, negative f·cos
     # the pass finished iteration 0: its trees are now the sampling trees
     assert guide.sampling.weight.sum() == 4               # the enormous one is finite and kept
     assert np.all(np.isfinite(guide.sampling.sums)) and guide.sampling.total.sum() > 0
+    assert guide.stats["splatted"] == 4
+
+
+def test_enormous_radiance_is_kept_and_the_beta_p_test_drops_fireflies():
+    """spec §6.2: L_c = acc_c/β_c only where β_c·p > 1e-4; enormous finite values are splatted as they are."""
+    s, _ = scenes.load("cornell-box", 8, 8)
+    for distribution in ("radiance", "full"):
+        guide = ppg.PPG(distribution=distribution, directional_filter="nearest", spatial_filter="nearest")
+        guide.prepare(s)
+        beta = np.array([[1.0, 1, 1], [1e-5, 1e-5, 1e-5], [1e-5, 1.0, 1.0], [1.0, 1, 1]])
+        Li = np.array([[2.0, 2, 2], [1e6, 1e6, 1e6], [1e6, 3.0, 3.0], [1e30, 1e30, 1e30]])
+        guide.update(records(4, Li, pdf=np.full(4, 2.0), beta=beta))
+        # radiance: record 1 loses all channels (β·p = 2e-5); full uses acc·p, which never divides by β
+        assert guide.stats["splatted"] == (3 if distribution == "radiance" else 4) and guide.stats["rejected"] == 0
+        total = guide.sampling.total.sum()
+        if distribution == "radiance":   # values L̂/p: 2/2, 0, (0 + 3 + 3)/3/2, 1e30/2
+            assert np.isclose(total, 1 + 1 + 0.5e30, rtol=1e-6)
+        else:                            # (mean(acc·p/0.5))² / p with no estimate yet; acc = Li·β
+            acc = Li * beta
+            expect = ((acc * 2.0 / 0.5).mean(axis=1) ** 2 / 2.0).sum()
+            # the vapg build turns leaf sums into sqrt(s·4^-d): compare the squared, area-weighted sums
+            leaf = guide.sampling.child < 0
+            area = 0.25 ** guide.sampling.depth[:, None].repeat(4, axis=1)[leaf]
+            assert np.isclose((guide.sampling.sums[leaf] ** 2 / area).sum(), expect, rtol=1e-5)
+        assert np.all(np.isfinite(guide.sampling.sums))
 
 
 @functools.lru_cache(maxsize=None)

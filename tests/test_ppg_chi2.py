@@ -1,0 +1,98 @@
+"""PPG/VAPG guides trained on synthetic incident-radiance targets, checked with Mitsuba's χ² test on
+the sphere (tests/chi2.py): the trained sampler matches its pdf, the pdf integrates to 1 and
+pdf(sample) equals the pdf returned with the sample."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from chi2 import assert_sphere_sampler
+from harness.backend import init
+from methods import ppg
+from methods.base import Query
+from test_ppg import records
+
+mi = init()
+import drjit as dr  # noqa: E402
+
+
+def _unit(*v):
+    v = np.array(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def _cone(d, axis, cos_max, value):
+    return np.where(d @ axis > cos_max, value, 0.0)
+
+
+# incident radiance along direction d (N, 3) -> (N,), each with an ambient floor so no cell is empty
+TARGETS = {
+    "small-bright-light": lambda d: _cone(d, _unit(0.3, 0.5, 0.8), 0.995, 1000.0) + 0.05,
+    "two-lights": lambda d: _cone(d, _unit(-0.6, 0.2, 0.7), 0.99, 300.0) + _cone(d, _unit(0.5, -0.7, -0.2), 0.98, 80.0)
+    + 0.02,
+    "near-uniform": lambda d: 1.0 + 0.1 * d[:, 2],
+    "grazing-lobe": lambda d: np.exp(30.0 * (d @ _unit(1.0, 0.2, 0.04) - 1.0)) * 50.0 + 0.01,
+}
+
+
+class UnitCubeScene:
+    """What PPG.prepare reads from a scene: its bounds."""
+
+    def bbox(self):
+        return mi.ScalarBoundingBox3f([0, 0, 0], [1, 1, 1])
+
+
+@functools.lru_cache(maxsize=None)
+def trained_guide(target, distribution, passes=3, n=100_000):
+    """One S-tree leaf (huge threshold), D-trees at most 6 deep so cells align with the χ² bins."""
+    guide = ppg.PPG(spatial_threshold=1e12, max_depth=6, distribution=distribution, spatial_filter="nearest")
+    guide.prepare(UnitCubeScene())
+    rng = np.random.default_rng(hash(target) % 2 ** 32)
+    for _ in range(passes):
+        d = rng.normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        Li = np.repeat(TARGETS[target](d)[:, None], 3, axis=1)
+        guide.update(records(n, Li, pdf=np.full(n, 1 / (4 * np.pi)), p=rng.random((n, 3)), wo=d))
+    guide.end_training()
+    assert guide.built and guide.stats["builds"] == 2
+    return guide
+
+
+def _query(n):
+    z = dr.zeros(mi.Vector3f, n)
+    return Query(p=mi.Point3f(dr.full(mi.Float, 0.5, n), 0.5, 0.5), n=z, wi=z)
+
+
+@pytest.mark.parametrize("distribution", ["radiance", "full"])
+@pytest.mark.parametrize("target", list(TARGETS))
+def test_trained_guide_passes_chi2_on_the_sphere(target, distribution):
+    guide = trained_guide(target, distribution)
+
+    def sample(u2):
+        return guide.sample(_query(dr.width(u2)), u2, mi.Bool(True))
+
+    def pdf(wo):
+        return guide.pdf(_query(dr.width(wo)), wo, mi.Bool(True))
+
+    assert_sphere_sampler(sample, pdf, label=f"{target}/{distribution}", res=64, ires=4)
+    # the guide learned the target: its pdf is highest where the radiance (or its sqrt) peaks
+    d = np.array(ppg.square_to_dir_np(np.random.default_rng(0).random((20000, 2))))
+    p = np.array(pdf(mi.Vector3f(d.T.astype(np.float32))))
+    L = TARGETS[target](d)
+    assert np.corrcoef(p, L if distribution == "radiance" else np.abs(L))[0, 1] > 0.5
+
+
+def test_chi2_helper_rejects_a_sampler_whose_pdf_is_wrong():
+    """The helper must be able to fail: a uniform sampler reported with a cosine-weighted pdf."""
+    from chi2 import check_sphere_sampler
+
+    def sample(u2):
+        return mi.warp.square_to_uniform_sphere(u2), dr.full(mi.Float, 1 / (4 * np.pi), dr.width(u2))
+
+    def wrong_pdf(wo):
+        return dr.maximum(wo.z, 0.0) / np.pi
+
+    accepted, test = check_sphere_sampler(sample, wrong_pdf, sample_count=200_000, res=32)
+    assert not accepted and test.pdf_mismatch > 0.5
