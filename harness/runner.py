@@ -3,7 +3,9 @@
 **Schedule** (:func:`run_cell`, the same for every method): training passes (records collected, the
 method's ``update`` called) until the training share of the budget is spent, then render passes with
 the method frozen. Every pass, training ones included, enters the final image with equal weight (the
-DF paper's convention). With an spp budget the training share is ``round(fraction * passes)`` passes;
+DF paper's convention), unless the guide weights its own groups of passes (``Guide.combine_images``:
+the runner keeps one sum per ``image_group`` that ``update`` names, the render passes last; PPG's
+``discard``/``inversevar``). With an spp budget the training share is ``round(fraction * passes)`` passes;
 with a time budget training stops at the first pass boundary after ``fraction * seconds`` and
 rendering stops at the first boundary after ``seconds`` (the reached spp is recorded). Methods that
 learn nothing (PT) render every pass.
@@ -111,10 +113,11 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     # ---- warm-up: compile every kernel of the run, identically for every method ---------------------
     warm = Tracer(scene, tracer_cfg, methods.create(spec.method, overrides))
     if warm.guide.needs_training:
-        res = warm.render_pass(spp_pass, WARMUP_SEED, collect=True)
+        res = warm.render_pass(spp_pass, WARMUP_SEED, collect=True, moments=warm.guide.image_moments)
+        warm.guide.observe_pass(res.image, res.spp)
         warm.guide.update(res.records)
         warm.guide.end_training()
-    warm.render_pass(spp_pass, WARMUP_SEED + 1)
+    warm.render_pass(spp_pass, WARMUP_SEED + 1, moments=warm.guide.image_moments)
     del warm
 
     tracer = Tracer(scene, tracer_cfg, methods.create(spec.method, overrides))
@@ -125,6 +128,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     t = {"inference": 0.0, "training": 0.0, "cache": 0.0, "training_phase": 0.0}
     total, spp, n_pass, n_train, n_bad, dropped = None, 0, 0, 0, 0, {}
     conv, pending_spp, pending_sec = [], list(exp.checkpoints_spp), list(exp.checkpoints_seconds)
+    groups = {}  # image_group key -> ImageGroup: the passes a guide may weight (combine_images)
     if exp.budget_kind == "spp":
         n_passes = int(exp.budget) // spp_pass
         n_train_passes = int(round(exp.training_fraction * n_passes)) if trains else 0
@@ -146,10 +150,12 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             still_training = False
         with clock:
             start = clock.elapsed
-            res = tracer.render_pass(spp_pass, pass_seed(seed, n_pass), collect=training)
+            res = tracer.render_pass(spp_pass, pass_seed(seed, n_pass), collect=training, moments=guide.image_moments)
             t["inference"] += res.stats.get("guide_seconds", 0.0)
+            stats = {}
             if training:
                 t_up = time.perf_counter()
+                guide.observe_pass(res.image, res.spp)
                 stats = guide.update(res.records) or {}
                 dt = time.perf_counter() - t_up
                 t["cache"] += float(stats.get("cache_seconds", 0.0))
@@ -161,6 +167,8 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             t["training_phase"] += clock.elapsed - start
         image = res.image.astype(np.float64) * spp_pass
         total = image if total is None else total + image
+        _add_to_group(groups, stats.get("image_group", "training") if training else "render", image, spp_pass,
+                      res.moments)
         spp += spp_pass
         n_pass += 1
         n_bad += res.stats["n_nonfinite"]
@@ -169,16 +177,17 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
         # ---- convergence snapshots (outside the clock) -------------------------------------------------
         due = [c for c in pending_spp if spp >= c] + [c for c in pending_sec if clock.elapsed >= c]
         if due:
-            m = metrics.image_metrics(total / spp, ref)
+            snapshot = combined_image(guide, groups, total, spp)
+            m = metrics.image_metrics(snapshot, ref)
             conv.append({"spp": spp, "seconds": clock.elapsed, "relmse": m["relmse"], "mse": m["mse"],
                          "mape": m["mape"], "status": m["status"]})
             if exp.save_snapshots:
-                conv[-1]["image"] = (total / spp).astype(np.float32)
+                conv[-1]["image"] = snapshot.astype(np.float32)
             pending_spp = [c for c in pending_spp if spp < c]
             pending_sec = [c for c in pending_sec if clock.elapsed < c]
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
         guide.end_training()
-    final = total / spp
+    final = combined_image(guide, groups, total, spp)
     m = metrics.image_metrics(final, ref)
     if not conv or conv[-1]["spp"] != spp:
         conv.append({"spp": spp, "seconds": clock.elapsed, "relmse": m["relmse"], "mse": m["mse"],
@@ -190,8 +199,35 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
            "seconds_training": t["training"], "seconds_cache": t["cache"],
            "seconds_training_phase": t["training_phase"], "peak_rss_mb": _peak_rss_mb(),
            "n_nonfinite_samples": n_bad, "records_dropped": json.dumps(dropped),
+           "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(groups.values(),
+                                                                          image_weights(guide, groups, spp))]),
            "effective": json.dumps(tracer.effective(), sort_keys=True), "method_config": json.dumps(overrides, sort_keys=True)}
     return row, conv, final
+
+
+def _add_to_group(groups: dict, key, image, spp: int, moments) -> None:
+    from methods.base import ImageGroup
+    g = groups.setdefault(key, ImageGroup(key=key))
+    g.sum = image if g.sum is None else g.sum + image
+    if moments is not None:
+        g.moments = moments.astype(np.float64) + (0.0 if g.moments is None else g.moments)
+    g.spp += spp
+    g.passes += 1
+
+
+def image_weights(guide, groups: dict, spp: int) -> list:
+    """Each group's weight in the image: the guide's ``combine_images`` choice, or spp/total (all
+    passes at equal weight, the default)."""
+    weights = guide.combine_images(list(groups.values()))
+    return [g.spp / spp for g in groups.values()] if weights is None else [float(w) for w in weights]
+
+
+def combined_image(guide, groups: dict, total, spp: int):
+    """The image so far: sum_g w_g · (group mean); exactly total/spp for the equal-weight default."""
+    weights = guide.combine_images(list(groups.values()))
+    if weights is None:
+        return total / spp
+    return sum(w * g.sum / g.spp for g, w in zip(groups.values(), weights) if w)
 
 
 # ---- the sweep ------------------------------------------------------------------------------------------

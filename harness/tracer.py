@@ -110,6 +110,7 @@ class PassResult:
     spp: int
     records: Records | None
     stats: dict
+    moments: np.ndarray | None = None  # (2, H, W, 3) per-pixel sums of sample values and squares (if asked)
 
 
 def _mis(a, b, power: bool):
@@ -172,8 +173,9 @@ class Tracer:
             return "wavefront"
         return "megakernel" if mode == "auto" else mode
 
-    def render_pass(self, spp: int, seed: int, collect: bool = False) -> PassResult:
-        """One pass of ``spp`` samples per pixel with sampler seed ``seed``; records if ``collect``."""
+    def render_pass(self, spp: int, seed: int, collect: bool = False, moments: bool = False) -> PassResult:
+        """One pass of ``spp`` samples per pixel with sampler seed ``seed``; records if ``collect``;
+        per-pixel sample moments if ``moments`` (for inverse-variance image combination)."""
         if spp <= 0:
             raise ConfigError(f"spp must be positive, got {spp}")
         mode = self.execution(collect)
@@ -204,10 +206,24 @@ class Tracer:
             n_bad = dr.sum(state.n_bad)
             film.put_block(block)
             image = film.develop()
-            dr.eval(image, n_bad)
+            sums = self._pixel_moments(L * weight, spp, w, h) if moments else None
+            dr.eval(image, n_bad, sums)
         stats.update(execution=mode, seconds=time.perf_counter() - t0, n_nonfinite=int(n_bad[0]),
                      samples=int(dr.width(state.L)), guide_seconds=self.guide_seconds)
-        return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats)
+        return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats,
+                          moments=None if sums is None else np.array(sums).reshape(h, w, 2, 3).transpose(2, 0, 1, 3))
+
+    @staticmethod
+    def _pixel_moments(x, spp, w, h):
+        """Σx and Σx² per pixel and channel of the lanes' sample values; lanes are pixel-major
+        (``ADIntegrator.sample_rays``), so a lane's pixel is lane // spp. Ignores the reconstruction
+        filter: the variance of a pixel's own samples, as PPG's inverse-variance weights assume."""
+        sums = dr.zeros(mi.Float, w * h * 6)
+        pixel = (dr.arange(mi.UInt32, dr.width(x)) // spp) * 6
+        for c in range(3):
+            dr.scatter_reduce(dr.ReduceOp.Add, sums, x[c], pixel + c)
+            dr.scatter_reduce(dr.ReduceOp.Add, sums, x[c] * x[c], pixel + 3 + c)
+        return sums
 
     # ------------------------------------------------------------------------------------------
     # Loop drivers
