@@ -3,7 +3,7 @@
 name: ci
 preset: practical
 scenes: [cornell-glossy, door, furnace]
-methods: [pt, ppg]
+methods: [pt, ppg, vapg]
 budget: {spp: 32}
 spp_per_pass: 8
 runs: 2

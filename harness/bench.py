@@ -104,7 +104,8 @@ def bench_scenes(args) -> int:
 def bench_method(args) -> int:
     """Guide throughput: after ``train_passes`` training passes on ``scene``, time one vertex query
     (sample + two pdfs, as the tracer asks) on batches of 2^14..2^18 random training-record vertices,
-    plus the time of each update (tree build) and the size of the guide's host state."""
+    plus the time of each update (tree build) and the size of the guide's host state (with the guide's
+    own breakdown where it has a ``summary()``: PPG's tree nodes, bytes and build times)."""
     import mitsuba as mi
 
     import methods
@@ -117,8 +118,10 @@ def bench_method(args) -> int:
     updates = []
     records = None
     for i in range(args.train_passes):
-        records = tracer.render_pass(args.spp, 100 + i, collect=True).records
+        res = tracer.render_pass(args.spp, 100 + i, collect=True)
+        records = res.records
         t0 = time.perf_counter()
+        guide.observe_pass(res.image, res.spp)
         guide.update(records)
         updates.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
@@ -147,10 +150,13 @@ def bench_method(args) -> int:
         rows.append({"queries": n, "ms": round(1e3 * t, 3), "mqps": round(n / t / 1e6, 3)})
     result = {"method": args.method, "scene": desc["name"], "train_passes": args.train_passes,
               "update_ms_median": round(1e3 * statistics.median(updates), 2), "update_ms_max": round(1e3 * max(updates), 2),
-              "host_state_mb": round(host_bytes / 2 ** 20, 3), "rows": rows}
+              "host_state_mb": round(host_bytes / 2 ** 20, 3), "rows": rows,
+              "state": guide.summary() if hasattr(guide, "summary") else {}}
     print(f"{args.method} on {desc['name']} after {args.train_passes} training passes of {args.spp} spp: "
           f"update median {result['update_ms_median']} ms (max {result['update_ms_max']} ms), host state "
           f"{result['host_state_mb']} MB")
+    if result["state"]:
+        print("state: " + ", ".join(f"{k} {v}" for k, v in result["state"].items()))
     print("| queries | ms (sample + 2 pdfs) | Mqueries/s |")
     print("|---|---|---|")
     for r in rows:

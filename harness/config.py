@@ -261,4 +261,4 @@ def cell_key(exp: Experiment, scene_key: str, spec: MethodSpec, seed: int, metho
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
-RESULT_SCHEMA = 1
+RESULT_SCHEMA = 2  # 2: PPG box directional filter by default, guide-chosen image combinations

@@ -1,11 +1,12 @@
 """CI regression on relMSE: a small fixed-seed config and a thresholds file per (scene, method).
 
 Thresholds are derived (``make thresholds``) from ``--seeds`` independent seeds that are *not* the CI
-config's seeds: threshold = mean + max(3·std, 0.25·mean) of their relMSE. A CI run is deterministic for
-its fixed seeds on one backend, so the margin only has to absorb float differences between machines and
-legitimate small changes; a real regression (a biased estimator, a lost MIS weight) moves relMSE by
-far more. ``check`` fails naming the cell, its relMSE, the threshold and by how much it is over, and
-also fails on any non-finite pixel.
+config's seeds: threshold = max(mean + max(3·std, 0.25·mean), 1.5·max) of their relMSE (the max term:
+PPG's and VAPG's relMSE at the tiny CI budget is heavy-tailed, so a few seeds underestimate its spread).
+A CI run is deterministic for its fixed seeds on one backend, so the margin only has to absorb float
+differences between machines and legitimate small changes; a real regression (a biased estimator, a
+lost MIS weight) moves relMSE by far more. ``check`` fails naming the cell, its relMSE, the threshold
+and by how much it is over, and also fails on any non-finite pixel.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from harness.backend import UserError
 
 MARGIN_STD = 3.0
 MARGIN_REL = 0.25
+MARGIN_MAX = 1.5
 
 
 def thresholds_path(config_path: str) -> str:
@@ -31,17 +33,19 @@ def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None) 
     exp.base_seed, exp.runs = 1000 + exp.base_seed, seeds  # seeds disjoint from the CI run's
     exp.name = exp.name + "-thresholds"
     folder = runner.run_experiment(exp, quiet=True)
-    runs, _ = runner.collect_tables(folder)
+    import pandas as pd
+    runs = pd.read_csv(os.path.join(folder, "runs.csv"))  # this run's cells only, not stale ones in the folder
     table = {}
     for (scene, method), g in runs.groupby(["scene", "method"]):
         v = g["relmse"].to_numpy(dtype=float)
         mean, std = float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
         table.setdefault(scene, {})[method] = {
-            "threshold": float(mean + max(MARGIN_STD * std, MARGIN_REL * mean)), "mean": mean, "std": std,
+            "threshold": float(max(mean + max(MARGIN_STD * std, MARGIN_REL * mean), MARGIN_MAX * v.max())),
+            "mean": mean, "std": std,
             "seeds": len(v)}
     path = out or thresholds_path(config_path)
-    header = (f"# relMSE thresholds for {os.path.basename(config_path)}: mean + max({MARGIN_STD}*std, "
-              f"{MARGIN_REL}*mean) over {seeds} seeds (base seed 1000+), regenerate with `make thresholds`\n")
+    header = (f"# relMSE thresholds for {os.path.basename(config_path)}: max(mean + max({MARGIN_STD}*std, "
+              f"{MARGIN_REL}*mean), {MARGIN_MAX}*max) over {seeds} seeds (base seed 1000+), regenerate with `make thresholds`\n")
     runner.write_atomic(path, header + yaml.safe_dump(table, sort_keys=True))
     return path
 

@@ -11,6 +11,7 @@ import importlib
 REGISTRY: dict[str, tuple[str, dict]] = {
     "pt": ("methods.pt:PathTracing", {}),
     "ppg": ("methods.ppg:PPG", {}),
+    "vapg": ("methods.ppg:VAPG", {}),
 }
 
 

@@ -1,18 +1,64 @@
-"""PPG: Practical Path Guiding (Müller, Gross, Novák, EGSR 2017), following the team spec
-``shared/specs/ppg.md``; registry name ``ppg``.
+"""PPG: Practical Path Guiding (Müller, Gross, Novák, EGSR 2017) and variance-aware PPG (Rath et al.
+2020), following the team spec ``shared/specs/ppg.md``; registry names ``ppg`` and ``vapg``.
 
 The SD-tree: a spatial binary tree over the scene's bounding cube (:class:`STree`) whose leaves own
 directional quadtrees (D-trees), all held in one flat *forest* (:class:`DTreeForest`, shared NumPy
 pools). Reset, build, refinement and splatting run on the host between passes, vectorised by tree
-level; lookups, pdfs and sampling run in Dr.Jit over the wavefront, so PPG guides from inside the
-tracer's megakernel. Iterations of 1, 2, 4, ... training passes; the target is incident radiance
-(RGB mean of Li, divided by the mixture pdf once), splatted with the stochastic spatial filter.
+level (frontier expansion, no per-record Python loops); lookups, pdfs and sampling run in Dr.Jit over
+the wavefront, so PPG guides from inside the tracer's megakernel. Iterations of 1, 2, 4, ... training
+passes.
 
-Left out so far (issue 5 continues): the variance-aware variant ``vapg``; the box spatial and box
-directional filters; the learned BSDF-selection probability; PPG's own image combinations
-(last iteration, inverse variance; the harness's equal-weight accumulation is used); the NEE
-``kickstart`` mode (the tracer's ``record_target`` modes cover weighted/full/indirect); the
-anti-firefly test on β·p (records carry Li, not β); the 32-records-per-path cap (paths are shorter).
+Options (:class:`PPGConfig`):
+
+* ``distribution`` (spec §12): ``radiance`` (PPG: RGB mean of L_i, divided by the mixture pdf once);
+  ``simple`` ((mean(f·cos·L)·m)²) and ``full`` ((mean(acc·p/I_px)·m)², the default of ``vapg``), with
+  the MIS compensation m = p_g/p (1 before the first build and in guide holes), the sqrt(s·4^-d) leaf
+  transform at build, and I_px from the training passes' images (:meth:`Guide.observe_pass`): three
+  rounds of a separable clamp-to-edge box sum with VAR's half-width rule, + 1e-3, 0.5 before the first
+  estimate. The pixel estimate uses the accumulated image of all training passes so far (the GPU
+  port's choice; the VAR code uses the last iteration only) and is refreshed after every iteration.
+* ``spatial_filter``: ``stochastic`` (default; jitter within the record's leaf box), ``box`` (every
+  overlapped leaf gets w·Vol(B∩L)/Vol(B); the part outside the cube is lost) or ``nearest``.
+* ``directional_filter``: ``box`` (default; a square of the receiving building leaf's size, the part
+  outside [0,1]² lost, no seam wrap) or ``nearest``.
+* ``selection``: ``fixed`` α = ``bsdf_fraction`` (0.5; the paper preset sets 0.3) or ``learned``: one
+  logit per S-tree leaf, Adam on the KL (or ``var``) loss of spec §8, θ ∈ [-20, 20], α ∈ [2e-9,
+  1 - 2e-9], state copied to both children on a split, α uploaded as an evaluated per-leaf array
+  gathered by leaf (never a literal, which would recompile the kernels). For ``simple``/``full`` the
+  loss sees the relative full integrand, as the VAR code.
+* ``combination`` (spec §11.3): ``all`` (default, the harness's equal-weight accumulation, the DF
+  protocol), ``discard`` (the last group of passes only: the frozen render passes, or the running
+  iteration at a checkpoint during training), ``inversevar`` (the last <= 4 groups weighted by
+  N_k/σ̂²_k, with σ̂² from per-pixel sample moments the tracer returns) and ``inversevar_code``
+  (1/σ̂²_k, the PPG code's weights). Groups are PPG iterations (``image_group`` from :meth:`update`)
+  and the render passes, which the runner sums separately (:meth:`Guide.combine_images`).
+* NEE interaction (spec §9): the tracer's ``record_target`` (``weighted`` / ``full`` / ``indirect``)
+  decides what a record's L_i holds; PPG needs nothing of its own for these.
+
+Safeguards (spec §13): records with p <= 0 or non-finite/negative acc or f·cos are rejected and
+counted; L_c = acc_c/β_c only where β_c·p > 1e-4 (anti-firefly); enormous finite values are kept and
+splatted as they are (float64 sums); W counts records whose value is 0; no finite scene bounds, or
+no training energy at all, leave BSDF sampling in force with a warning.
+
+Deviations from the spec, and why:
+
+* The schedule is the harness's (one for all methods): training ends where its training share ends,
+  usually inside an iteration; see :class:`PPG`. VAPG therefore keeps PPG's schedule (no VAR time
+  schedule, no disabled extension rule) and PPG's practical defaults (c = 4000, ρ = 0.01, filters),
+  which is the DF protocol's "PPG preset with distribution = full".
+* Learned α: at most ``selection_max_steps`` (256) Adam steps per leaf and pass; a leaf with more than
+  2·256 records per pass takes proportionally larger mini-batches instead of one step per record pair
+  (Python cost per pass is bounded by the number of rounds, not by the records). α changes between
+  passes only. Delta-lobe and null records do not train α (the tracer never records delta vertices).
+* ``discard``/``inversevar`` combine the harness's groups: with an spp budget the final group is the
+  render share of the budget, not PPG's extended final iteration.
+
+Left out: the NEE ``kickstart`` mode: it needs NEE switched on and off per pass inside one run (the
+harness runs one tracer configuration per cell, the same for every method) and extra training records
+at the NEE direction with p = p_l and weight 0.5, which the tracer does not produce (Records hold
+``Ls_nee``, the NEE radiance at x_k, but not its direction or light pdf); ``weighted`` covers the
+practical preset. The 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
+default). The optional S-tree memory cap (off by default in the spec).
 
 Conventions (spec §3, §5): the square is the cylindrical equal-area map of the full sphere,
 ``u = (z + 1) / 2``, ``v = phi / (2 pi)``, so ``pdf_omega = pdf_square / (4 pi)``. A D-tree node has four
