@@ -969,8 +969,9 @@ class PPG(Guide):
 
     def summary(self) -> dict:
         """Tree sizes and host bytes (for ``bench method``)."""
-        f_bytes = lambda f: sum(getattr(f, k).nbytes for k in ("sums", "child", "tree_of", "depth", "root",  # noqa: E731
-                                                               "total", "weight"))
+        def f_bytes(f):
+            return sum(getattr(f, k).nbytes for k in ("sums", "child", "tree_of", "depth", "root", "total", "weight"))
+
         st = self.stree
         return {"stree_nodes": int(len(st.axis)), "stree_leaves": int((st.child[:, 0] < 0).sum()),
                 "dtree_nodes_sampling": int(len(self.sampling.sums)), "dtree_nodes_building": int(len(self.building.sums)),

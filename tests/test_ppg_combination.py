@@ -131,3 +131,24 @@ def test_ppg_files_each_training_pass_under_its_iteration():
     guide.prepare(_Bounds([0, 0, 0], [1, 1, 1]))
     keys = [guide.update(records(4, np.ones((4, 3))))["image_group"] for _ in range(7)]
     assert keys == [0, 1, 1, 2, 2, 2, 2]
+
+
+@pytest.mark.parametrize("method,cfg", [("ppg", {"combination": "inversevar"}), ("vapg", {"combination": "discard"})])
+def test_ppg_and_vapg_combinations_through_the_runner(tmp_path, method, cfg):
+    path = tmp_path / "c.yaml"
+    path.write_text(BASE.replace("budget: {spp: 24}", "budget: {spp: 48}"))
+    exp = config.load(str(path))
+    scene, _ = scenes.load("cornell-box", 16, 16)
+    from harness.reference import render_native
+    ref = render_native(scene, 7, 64, progress=False)
+    row, conv, image = runner.run_cell(exp, scene, ref, config.MethodSpec(method, method, cfg), seed=2)
+    groups = json.loads(row["image_groups"])
+    # 24 passes, 8 training: iterations 0 (1 pass), 1 (2), 2 (4), 3 (1, unfinished), then the render passes
+    assert [(k, n) for k, n, _ in groups] == [("0", 2), ("1", 4), ("2", 8), ("3", 2), ("render", 32)]
+    w = np.array([g[2] for g in groups])
+    assert np.isclose(w.sum(), 1) and np.all(np.isfinite(image)) and row["status"] == "ok"
+    if cfg["combination"] == "discard":
+        assert list(w) == [0, 0, 0, 0, 1]
+    else:
+        assert w[0] == 0 and np.all(w[1:] > 0) and w[-1] == w.max()   # the last 4, the big final group first
+    assert row["relmse"] < 1.0

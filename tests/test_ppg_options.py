@@ -133,6 +133,10 @@ def test_vapg_full_target_uses_the_pixel_estimate_and_mis_compensation():
     guide = ppg.VAPG(spatial_filter="nearest", directional_filter="nearest")
     assert guide.config.distribution == "full" and "sample_index" in guide.record_fields
     guide.prepare(s)
+    # before the first build: no MIS compensation (m = 1 even where p_g > 0) and I_px = 0.5
+    guide._train(records(1, np.full((1, 3), 2.0), pdf=np.array([4.0]), pdf_guide=np.array([1.0])))
+    assert np.isclose(guide.building.sums.sum(), (2.0 * 4.0 / 0.5) ** 2 / 4.0)
+    guide.building = guide.sampling.reset(guide.config.rho)
     image = np.zeros((2, 4, 3))
     image[:, :2] = 2.0
     guide.observe_pass(image, 4)
