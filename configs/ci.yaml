@@ -3,7 +3,7 @@
 name: ci
 preset: practical
 scenes: [cornell-glossy, door, furnace]
-methods: [pt, ppg, vapg]
+methods: [pt, ppg, vapg, df-n, df-l, df-l-nc]
 budget: {spp: 32}
 spp_per_pass: 8
 runs: 2

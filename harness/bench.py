@@ -164,3 +164,82 @@ def bench_method(args) -> int:
     if args.json:
         print(json.dumps(result))
     return 0
+
+
+def bench_df(args) -> int:
+    """DF's cost in the shape of the DF supplement's Tables 2-4, on one scene (default door).
+
+    Table 2: ms per operation at batch sizes 2^14..2^18 (method inference, a method training step,
+    cache inference, a cache training step; ``methods.df_core.time_ops``). Table 3: the run-time
+    breakdown of ``train_passes`` training passes (raytrace = pass time minus guide inference;
+    method inference; method training; cache inference; cache training). Table 4: bytes of the
+    tracer's wavefront state (its memory estimate), the method and the cache, in the training phase
+    and in the guiding-only phase. Finally the guiding-only pass time relative to PT, interleaved."""
+    import torch
+
+    import methods
+    from harness import backend, scenes
+    from harness.tracer import BYTES_PER_PATH, Tracer, TracerConfig
+    from methods import df_core
+    prov = backend.provenance()
+    mode = methods.create(args.method).config.interpolation
+    table2 = df_core.time_ops(batch_sizes=[2 ** k for k in range(14, 19)], repeats=args.repeats, mode=mode)
+    scene, desc = scenes.load(args.scene)
+    guide = methods.create(args.method)
+    tracer = Tracer(scene, TracerConfig(), guide)
+    w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+    tracer.render_pass(args.spp, 0, collect=True)             # compile the training kernels (not timed)
+    parts = {"raytrace": 0.0, "method_inference": 0.0, "method_training": 0.0, "cache_inference": 0.0,
+             "cache_training": 0.0}
+    record_bytes = 0
+    for i in range(args.train_passes):
+        res = tracer.render_pass(args.spp, 100 + i, collect=True)
+        t0 = time.perf_counter()
+        stats = guide.update(res.records)
+        dt = time.perf_counter() - t0
+        record_bytes = max(record_bytes, sum(a.nbytes for a in res.records.numpy().values()))
+        parts["raytrace"] += res.stats["seconds"] - res.stats["guide_seconds"]
+        parts["method_inference"] += res.stats["guide_seconds"]
+        parts["cache_training"] += stats.get("cache_train_seconds", 0.0)
+        parts["cache_inference"] += stats.get("cache_query_seconds", 0.0)
+        parts["method_training"] += dt - stats.get("cache_seconds", 0.0)
+    frozen = guide.end_training()
+    lanes = w * h * args.spp
+    memory = {"training": {"tracer": lanes * BYTES_PER_PATH["wavefront"] + record_bytes,
+                           "method": frozen["memory_training"]["method_inference"] + frozen["memory_training"]["method_training"],
+                           "cache": frozen["memory_training"]["cache"]},
+              "guiding": {"tracer": lanes * BYTES_PER_PATH["wavefront"],
+                          "method": frozen["memory_guiding"]["method_inference"] + frozen["memory_guiding"]["method_training"],
+                          "cache": frozen["memory_guiding"]["cache"]}}
+    pt = Tracer(scene, TracerConfig())
+    pt.render_pass(args.spp, 1)
+    tracer.render_pass(args.spp, 1)
+    ratios, t_df, t_pt = [], [], []
+    for r in range(args.rounds):
+        order = [(tracer, t_df), (pt, t_pt)] if r % 2 == 0 else [(pt, t_pt), (tracer, t_df)]
+        for tr, out in order:
+            out.append(tr.render_pass(args.spp, 200 + r).stats["seconds"])
+        ratios.append(t_df[-1] / t_pt[-1])
+    result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
+              "train_passes": args.train_passes, "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
+              "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
+              "guiding_pass_seconds_median": statistics.median(t_df), "pt_pass_seconds_median": statistics.median(t_pt),
+              "guiding_cost_vs_pt_median": statistics.median(ratios), "stats": {k: v for k, v in frozen.items()
+                                                                              if not k.startswith("memory")}}
+    print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}")
+    print("Table 2 (ms per call) | batch | method inference | guide sample+pdf | method train step | "
+          "cache inference | cache train step | µs/query (inference) |")
+    for r in table2:
+        print(f"| {r['batch']} | {r['df_infer_ms']:.2f} | {r['df_guide_ms']:.2f} | {r['df_train_ms']:.2f} | "
+              f"{r['nrc_infer_ms']:.2f} | {r['nrc_train_ms']:.2f} | {r['df_infer_us_per_query']:.2f} |")
+    total = sum(parts.values())
+    print(f"Table 3 ({args.train_passes} training passes of {args.spp} spp, s and share): "
+          + ", ".join(f"{k} {v:.2f} ({100 * v / total:.0f}%)" for k, v in parts.items()))
+    mb = lambda b: f"{b / 2 ** 20:.1f} MB"  # noqa: E731
+    print("Table 4: " + "; ".join(f"{phase}: " + ", ".join(f"{k} {mb(v)}" for k, v in m.items())
+                                  for phase, m in memory.items()))
+    print(f"guiding-only pass: {result['guiding_pass_seconds_median']:.3f} s vs PT {result['pt_pass_seconds_median']:.3f} s "
+          f"= {result['guiding_cost_vs_pt_median']:.2f}x (median of {args.rounds} interleaved rounds)")
+    if args.json:
+        print(json.dumps(result))
+    return 0

@@ -68,6 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--train-passes", type=_positive("--train-passes"), default=7)
     bm.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per training pass")
     bm.add_argument("--json", action="store_true")
+    bd = bsub.add_parser("df", help="DF cost tables: per-op ms (Table 2), run-time split (3), memory (4), vs PT")
+    bd.add_argument("method", nargs="?", default="df-l", help="df-l, df-n or df-l-nc")
+    bd.add_argument("--scene", default="door")
+    bd.add_argument("--train-passes", type=_positive("--train-passes"), default=8)
+    bd.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per pass")
+    bd.add_argument("--rounds", type=_positive("--rounds"), default=5)
+    bd.add_argument("--repeats", type=_positive("--repeats"), default=3, help="calls per Table 2 timing")
+    bd.add_argument("--json", action="store_true")
     bt = bsub.add_parser("tracer", help="native path vs our PT, interleaved in one process")
     bt.add_argument("--scene", default="cornell-box")
     bt.add_argument("--width", type=_positive("--width"), default=320)
@@ -109,6 +117,9 @@ def main(argv=None) -> int:
         if args.command == "bench" and args.bench == "scenes":
             from harness.bench import bench_scenes
             return bench_scenes(args)
+        if args.command == "bench" and args.bench == "df":
+            from harness.bench import bench_df
+            return bench_df(args)
         if args.command == "bench" and args.bench == "method":
             from harness.bench import bench_method
             return bench_method(args)

@@ -208,6 +208,7 @@ class Tracer:
             image = film.develop()
             sums = self._pixel_moments(L * weight, spp, w, h) if moments else None
             dr.eval(image, n_bad, sums)
+            dr.sync_thread()  # kernel launches are asynchronous: wait, or "seconds" measures only the launch
         stats.update(execution=mode, seconds=time.perf_counter() - t0, n_nonfinite=int(n_bad[0]),
                      samples=int(dr.width(state.L)), guide_seconds=self.guide_seconds)
         return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats,

@@ -12,6 +12,9 @@ REGISTRY: dict[str, tuple[str, dict]] = {
     "pt": ("methods.pt:PathTracing", {}),
     "ppg": ("methods.ppg:PPG", {}),
     "vapg": ("methods.ppg:VAPG", {}),
+    "df-n": ("methods.df:DFN", {}),
+    "df-l": ("methods.df:DistributionFactorization", {}),
+    "df-l-nc": ("methods.df:DFLNoCache", {}),
 }
 
 

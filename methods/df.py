@@ -1,0 +1,511 @@
+"""DF-N and DF-L: *Neural Path Guiding with Distribution Factorization* (Figueiredo, He, Kalantari,
+EGSR 2025), with its neural radiance cache (NRC), following the team spec ``shared/specs/df.md``;
+registry names ``df-n`` (nearest interpolation), ``df-l`` (linear) and ``df-l-nc`` (linear, no cache).
+
+The guide factorises the world-space directional density on DF's equal-area square
+(``u = (1 - z)/2``, ``v = phi/(2 pi)``, ``pdf_omega = p(u, v)/(4 pi)``) into a marginal over u (16
+bins, the θ-network) and a conditional over v given u (32 bins, the φ-network), each a dense feature
+grid plus a bias-free MLP (``methods/df_core.py`` holds the networks, 1-D pdfs, samplers, encodings,
+masked Adam and EMA). This module is the guide: the tracer contract, training records to targets
+(the NRC rewrite), batching and the schedule.
+
+Per vertex (a host guide: PyTorch on compacted batches of the wavefront's live smooth lanes). DF's
+alpha is constant, so the tracer draws the strategy first and passes ``pick``; the θ-network runs once,
+the φ-network once at the u that will be used (the guide's sample on picked lanes, the BSDF sample's
+u otherwise, spec §7), and once more at the NEE direction (NEE only). The φ-network's grid, SH and
+OneBlob features are computed once and reused for the NEE pass. All rendering uses the EMA weights.
+
+Training (every training pass): the tracer's records (vertices 0..3) carry inputs, f·cos, the mixture
+pdf, the MC incident radiance Li, the NEE found at the vertex and the properties of the next vertex.
+1. NRC steps on y = Ls_nee + f·cos·Li/p, the one-sample estimate of the radiance scattered at x_k
+   (emission at x_k excluded), relative L2 loss on the detached prediction's luminance (§10);
+2. target rewrite, mode 4 (§11): L̂ = next_Le + max(Ŝ(x_{k+1}), 0) where x_{k+1} is a smooth surface
+   (else the MC Li is kept), then divided channel-wise by Ŝ(x_k) where it exceeds 1e-5; F = mean_c(f·cos·L̂);
+3. DF steps on the KL loss  -F/(p + 1e-5) · log(P_θ(u)·P_φ(v|u) + 1e-5)  (§12) with teacher forcing
+   (φ conditioned on the record's own u), on a uniform random subset of the pass's records (§14).
+After ``end_training`` the raw networks, optimizer states and the whole cache are freed; only the EMA
+networks stay (supplement Table 4: the guiding-only phase holds no training memory).
+
+Deviations from the spec, each a config option whose default is the paper's or the spec's
+recommendation:
+* One pass may hold several spp (the harness's ``spp_per_pass``); it is trained as that many of DF's
+  1-spp frames: the per-frame batch plan (for n/spp records) is repeated spp times on disjoint random
+  chunks, so the optimizer takes as many steps per sample as DF does. Batches and minimum batches
+  scale with the pixel count (``reference_pixels``, spec §14 scaling).
+* NRC rewrite without a delta-chain walk: a record whose next vertex has no smooth lobe (a delta-only
+  surface, a miss) keeps its MC incident radiance; the spec's walk-back over delta records is needed
+  only where records are kept at delta vertices, which this tracer never makes. The record of a path
+  ended by Russian roulette keeps its MC value too (RR starts at depth 5 > the trained depths 0..3).
+* The NRC's training target divides by the exact mixture pdf (records have p > 0); the code adds 1e-5.
+* Roughness input: r = sqrt(alpha) of the BSDF's "alpha" attribute where it has one, 1 elsewhere
+  (diffuse; smooth lobes are never queried). ``principled`` BSDFs expose "roughness" differently; that
+  mapping is left out (none of the built-in scenes uses them).
+* Records are a uniform random subset (spec recommendation, ``training_subset: random``); ``prefix``
+  reproduces the released code's first-N selection.
+* Non-finite losses or gradients skip the step and are counted (spec §12 safeguard).
+* fp32 everywhere (the original trains in fp16 with loss scaling).
+Left out: the 1e-5 added to the throughput division (the tracer divides exactly), fp16, the periodic
+v-seam variant, NRC modes other than 0 (``radiance_cache: false``) and 4.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from methods.base import ConfigError, Guide, GuideConfig, GuideVertex, NEXT_VERTEX_FIELDS
+
+INTERPOLATIONS = ("linear", "nearest")
+POSITION_ENCODINGS = ("dense_grid",)
+SUBSETS = ("random", "prefix")
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:  # one clear line, raised at construction before any work
+        raise ConfigError("DF methods need PyTorch: run `make setup` or `pip install torch==2.13.0` "
+                          "(the CPU wheel)") from None
+    return torch
+
+
+@dataclass(frozen=True)
+class DFConfig(GuideConfig):
+    interpolation: str = "linear"       # linear (DF-L) | nearest (DF-N)
+    radiance_cache: bool = True         # NRC target rewrite, mode 4 (False: mode 0, raw MC targets)
+    bsdf_fraction: float = 0.3          # alpha, fixed (the paper's value)
+    n_theta: int = 16                   # bins of the marginal over u
+    n_phi: int = 32                     # bins of the conditional over v
+    position_encoding: str = "dense_grid"
+    grid_levels: int = 8
+    grid_features: int = 4
+    grid_base_resolution: int = 8
+    grid_per_level_scale: float = 1.405
+    width: int = 64
+    hidden_layers: int = 3
+    lr: float = 3e-2
+    ema_decay: float = 0.95
+    l2: float = 1e-6
+    batch: int = 393216                 # DF batch at reference_pixels
+    min_batch: int = 65536              # smaller batches are skipped
+    steps_per_frame: int = 5            # at most this many DF steps per spp (DF's 1-spp frame)
+    nrc_lr: float = 8e-3
+    nrc_ema_decay: float = 0.99
+    nrc_batch_cap: int = 2 ** 20
+    nrc_min_batch: int = 65536
+    nrc_steps_per_frame: int = 4        # at least this many NRC steps per spp (disjoint chunks)
+    nrc_clamp_negative: bool = True     # clamp Ŝ at 0 in the replace step (spec recommendation)
+    reference_pixels: int = 921600      # 1280x720: the batch constants' resolution (scaled, §14)
+    max_train_depth: int = 4            # records at vertices 0..3 train
+    training_subset: str = "random"     # random | prefix (released code: first records in buffer order)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.interpolation not in INTERPOLATIONS:
+            raise ConfigError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}, got '{self.interpolation}'")
+        if self.position_encoding not in POSITION_ENCODINGS:
+            raise ConfigError(f"position_encoding must be one of {', '.join(POSITION_ENCODINGS)}, "
+                              f"got '{self.position_encoding}'")
+        if self.training_subset not in SUBSETS:
+            raise ConfigError(f"training_subset must be one of {', '.join(SUBSETS)}, got '{self.training_subset}'")
+        for key in ("n_theta", "n_phi"):
+            if int(getattr(self, key)) < 2:
+                raise ConfigError(f"{key} must be >= 2, got {getattr(self, key)}")
+        for key in ("lr", "nrc_lr"):
+            if not float(getattr(self, key)) > 0:
+                raise ConfigError(f"{key} must be > 0, got {getattr(self, key)}")
+        for key in ("ema_decay", "nrc_ema_decay"):
+            if not 0.0 <= float(getattr(self, key)) < 1.0:
+                raise ConfigError(f"{key} must be in [0, 1), got {getattr(self, key)}")
+        if not 0.0 < float(self.bsdf_fraction) < 1.0:
+            raise ConfigError(f"bsdf_fraction must be in (0, 1), got {self.bsdf_fraction}")
+        for key in ("grid_levels", "grid_features", "grid_base_resolution", "width", "hidden_layers", "batch",
+                    "min_batch", "steps_per_frame", "nrc_batch_cap", "nrc_min_batch", "nrc_steps_per_frame",
+                    "reference_pixels", "max_train_depth"):
+            if int(getattr(self, key)) < 1:
+                raise ConfigError(f"{key} must be >= 1, got {getattr(self, key)}")
+
+
+def batch_plan(n: int, batch: int, min_batch: int, max_steps: int) -> list[int]:
+    """DF's per-frame batches (spec §14): full batches, the last one partial and rounded down to a
+    multiple of 128, at most ``max_steps``, stopping at the first batch below ``min_batch``."""
+    sizes = []
+    batch = max(batch - batch % 128, 128)   # a scaled batch stays a multiple of 128, as DF's 393,216
+    left = min(n, batch * max_steps)
+    while left > 0 and len(sizes) < max_steps:
+        b = min(batch, left)
+        b -= b % 128
+        if b < min_batch or b <= 0:
+            break
+        sizes.append(b)
+        left -= b
+    return sizes
+
+
+def nrc_batch_plan(n: int, cap: int, min_batch: int, min_steps: int) -> list[int]:
+    """The NRC's disjoint chunks (spec §10): n_b = max(n // cap + 1, min_steps), b = min(n // n_b, cap)
+    rounded down to 128; nothing when b < min_batch."""
+    n_b = max(n // cap + 1, min_steps)
+    b = min(n // n_b, cap)
+    b -= b % 128
+    return [b] * n_b if b >= min_batch and b > 0 else []
+
+
+def rewrite_targets(bsdf_cos, Li, next_Le, next_query, S_own, S_next, clamp_negative=True):
+    """DF's loss weights F with the NRC, mode 4 (spec §11.1-11.3), for (N, 3) torch tensors.
+
+    Replace: where the record's ray reached a smooth surface, its MC incident radiance becomes the
+    next vertex's emission plus the cache there, L̂ = next_Le + Ŝ(x_{k+1}) (Ŝ clamped at 0 unless
+    ``clamp_negative`` is off); elsewhere (misses, delta-only surfaces) the MC value stays. Normalise:
+    divide each channel by Ŝ(x_k) where it exceeds 1e-5. F = mean_c(f·cos · L̂)."""
+    import torch
+    if clamp_negative:
+        S_next = torch.clamp(S_next, min=0.0)
+    L_hat = torch.where(next_query[:, None], next_Le + S_next, Li)
+    L_hat = torch.where(S_own > 1e-5, L_hat / S_own.clamp(min=1e-5), L_hat)
+    return (bsdf_cos * L_hat).mean(dim=1)
+
+
+class DistributionFactorization(Guide):
+    """DF-L by default; ``interpolation: nearest`` is DF-N, ``radiance_cache: false`` is DF-L w/o cache."""
+    Config = DFConfig
+    name = "df-l"
+    host = True
+    product_inputs = "optional"
+    record_fields = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "bounce", "sample_index", "roughness",
+                               "albedo_diffuse", "albedo_specular", "Ls_nee"}) | NEXT_VERTEX_FIELDS
+
+    #: registry-independent defaults of a variant (DF-N: nearest interpolation)
+    variant_defaults: dict = {}
+
+    def __init__(self, config=None, **overrides):
+        if config is None:
+            overrides = {**self.variant_defaults, **overrides}
+        super().__init__(config, **overrides)
+        self.torch = _torch()
+        from methods import df_core
+        self.core = df_core
+        c = self.config
+        self.generator = self.torch.Generator().manual_seed(c.seed)
+        self.torch.manual_seed(c.seed)
+        self.device = self.torch.device("cpu")
+        self.trainer = df_core.DFTrainer(
+            mode=c.interpolation, lr=c.lr, l2=c.l2, ema_decay=c.ema_decay, n_theta=c.n_theta, n_phi=c.n_phi,
+            grid_levels=c.grid_levels, grid_features=c.grid_features, grid_base_resolution=c.grid_base_resolution,
+            grid_per_level_scale=c.grid_per_level_scale, width=c.width, hidden_layers=c.hidden_layers)
+        self.nrc = (df_core.NRCTrainer(lr=c.nrc_lr, l2=c.l2, ema_decay=c.nrc_ema_decay)
+                    if c.radiance_cache else None)
+        self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it (spec §13)
+        self.box = (np.zeros(3, np.float32), np.ones(3, np.float32))
+        self.scale = 1.0
+        self.stats = {"passes": 0, "df_steps": 0, "nrc_steps": 0, "records": 0, "samples": 0,
+                      "dropped_nonfinite": 0, "skipped_nonfinite_steps": 0, "skipped_passes": 0,
+                      "nrc_negative_clamped": 0}
+        self.last_loss = math.nan
+        self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
+
+    # ---- setup ---------------------------------------------------------------------------------------
+    @property
+    def fixed_bsdf_fraction(self):
+        return float(self.config.bsdf_fraction)
+
+    def prepare(self, scene, analysis=None) -> None:
+        import mitsuba as mi
+        box = scene.bbox()
+        lo, hi = np.array([float(c) for c in box.min]), np.array([float(c) for c in box.max])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            print(f"warning: {self.name}: scene bounds are not finite; positions are mapped from the unit cube",
+                  file=sys.stderr)
+            lo, hi = np.zeros(3), np.ones(3)
+        # spec §6: inflate by 0.5 % of the diagonal, then x -> 0.5 + (x - centre)/extent
+        pad = 0.005 * float(np.linalg.norm(hi - lo))
+        lo, hi = lo - pad, hi + pad
+        extent = np.maximum(hi - lo, 1e-6)
+        self.box = (self.torch.tensor((lo + hi) / 2, dtype=self.torch.float32),
+                    self.torch.tensor(extent, dtype=self.torch.float32))
+        film = scene.sensors()[0].film()
+        w, h = (int(v) for v in film.crop_size())
+        self.pixels = w * h
+        self.scale = self.pixels / float(self.config.reference_pixels)
+        if mi.variant().startswith("cuda") and self.torch.cuda.is_available():
+            # before any step: Module.to keeps the Parameter objects the EMA and optimizers hold
+            self.device = self.torch.device("cuda")
+            for trainer in (self.trainer, self.nrc):
+                if trainer is not None:
+                    trainer.net.to(self.device)
+                    trainer.ema.module.to(self.device)
+            self.box = tuple(x.to(self.device) for x in self.box)
+        self.inference = self.trainer.ema.module
+
+    # ---- inputs (spec §6) -----------------------------------------------------------------------------
+    def _position(self, p):
+        centre, extent = self.box
+        return 0.5 + (p - centre) / extent
+
+    def _aux(self, n, roughness):
+        torch = self.torch
+        theta_n = torch.acos(torch.clamp(n[:, 2], -1.0, 1.0)) / math.pi
+        phi_n = torch.atan2(n[:, 1], n[:, 0])
+        phi_n = torch.where(phi_n < 0, phi_n + 2 * math.pi, phi_n) / (2 * math.pi)
+        if roughness is None:
+            r = torch.ones_like(theta_n)
+        else:  # sqrt(alpha_GGX) for microfacet lobes; 1 (diffuse) where the BSDF has no alpha
+            r = torch.where(roughness > 0, torch.sqrt(torch.clamp(roughness, min=0.0)), torch.ones_like(roughness))
+        return torch.stack([theta_n, phi_n, 1.0 - torch.exp(-r)], dim=1)
+
+    def _vec(self, x):
+        return self.torch.stack([x.x.torch(), x.y.torch(), x.z.torch()], dim=1).to(self.device)
+
+    # ---- guiding (host: one batched evaluation per bounce) -------------------------------------------------
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
+        import drjit as dr
+        import mitsuba as mi
+        torch, core, mode = self.torch, self.core, self.config.interpolation
+        m = dr.width(u2)
+        with torch.inference_mode():
+            pos = self._position(self._vec(query.p))
+            wi = self._vec(query.wi)
+            aux = self._aux(self._vec(query.n),
+                            None if query.roughness is None else query.roughness.torch().to(self.device))
+            xi_u, xi_v = u2.x.torch().to(self.device), u2.y.torch().to(self.device)
+            if pick is None:  # both directions needed: evaluate the conditional at both
+                pick_t = None
+            else:
+                pick_t = pick.torch().to(self.device).bool()
+            net = self.inference
+            theta_logits, features = net.theta_logits_and_phi_features(pos, wi, aux)  # one grid lookup
+            P_theta = core.bin_densities(theta_logits)
+            u_g, _ = core.sample_1d(P_theta, xi_u, mode)
+            u_b, v_b = core.sphere_to_square(self._vec(wo_bsdf))
+            if pick_t is None:
+                P_phi_g = core.bin_densities(net.phi_logits(features, net.u_condition(u_g, mode)))
+                v_g, pv_g = core.sample_1d(P_phi_g, xi_v, mode)
+                pdf_wo = core.pdf_1d(P_theta, u_g, mode) * pv_g * core.INV_FOUR_PI
+                P_phi_b = core.bin_densities(net.phi_logits(features, net.u_condition(u_b, mode)))
+                pdf_bsdf = core.pdf_1d(P_theta, u_b, mode) * core.pdf_1d(P_phi_b, v_b, mode) * core.INV_FOUR_PI
+            else:
+                # one φ pass at the u that will be used: the guide's own sample or the BSDF sample's
+                u = torch.where(pick_t, u_g, u_b)
+                P_phi = core.bin_densities(net.phi_logits(features, net.u_condition(u, mode)))
+                v_g, _ = core.sample_1d(P_phi, xi_v, mode)
+                v = torch.where(pick_t, v_g, v_b)
+                pdf_wo = pdf_bsdf = core.pdf_1d(P_theta, u, mode) * core.pdf_1d(P_phi, v, mode) * core.INV_FOUR_PI
+            wo = core.square_to_sphere(u_g, v_g)
+            pdf_nee = self._pdf_nee(net, P_theta, features, self._vec(wo_nee))
+        to_mi = lambda x: mi.Float(x.float().contiguous().cpu().clone())  # noqa: E731 (own buffers)
+        return GuideVertex(alpha=dr.full(mi.Float, self.fixed_bsdf_fraction, m),
+                           wo=mi.Vector3f(to_mi(wo[:, 0]), to_mi(wo[:, 1]), to_mi(wo[:, 2])),
+                           pdf_wo=to_mi(pdf_wo), pdf_bsdf=to_mi(pdf_bsdf), pdf_nee=to_mi(pdf_nee))
+
+    def _pdf_nee(self, net, P_theta, features, wo_nee):
+        """Guide pdf at the light direction: θ output reused, a second φ pass on lanes that have one."""
+        torch, core, mode = self.torch, self.core, self.config.interpolation
+        out = torch.zeros(wo_nee.shape[0], device=wo_nee.device)
+        has = (wo_nee * wo_nee).sum(dim=1) > 0.5  # the tracer passes 0 where no light was sampled
+        if not bool(has.any()):
+            return out
+        idx = torch.nonzero(has).squeeze(1)
+        u_l, v_l = core.sphere_to_square(wo_nee[idx])
+        P_phi_l = core.bin_densities(net.phi_logits(features[idx], net.u_condition(u_l, mode)))
+        out[idx] = core.pdf_1d(P_theta[idx], u_l, mode) * core.pdf_1d(P_phi_l, v_l, mode) * core.INV_FOUR_PI
+        return out
+
+    def sample(self, query, u2, active):
+        g = self.vertex(query, u2, query.wi, query.wi, active)
+        return g.wo, g.pdf_wo
+
+    def pdf(self, query, wo, active):
+        return self.vertex(query, dr_zeros_2d(query), wo, wo, active).pdf_bsdf
+
+    def bsdf_fraction(self, query, active):
+        return self.fixed_bsdf_fraction
+
+    def _host_marginal(self, p, n, wi, roughness):
+        """θ densities and φ features of the EMA guide at (N, 3) NumPy inputs (call in inference mode)."""
+        torch = self.torch
+        t = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
+        aux = self._aux(t(n), None if roughness is None else t(roughness))
+        theta_logits, features = self.inference.theta_logits_and_phi_features(self._position(t(p)), t(wi), aux)
+        return self.core.bin_densities(theta_logits), features
+
+    def pdf_np(self, p, n, wi, wo, roughness=None) -> np.ndarray:
+        """Solid-angle pdf of the EMA guide at (N, 3) NumPy inputs (tests, plots)."""
+        torch, core, mode, net = self.torch, self.core, self.config.interpolation, self.inference
+        with torch.inference_mode():
+            P_theta, features = self._host_marginal(p, n, wi, roughness)
+            u, v = core.sphere_to_square(torch.as_tensor(np.asarray(wo, np.float32), device=self.device))
+            P_phi = core.bin_densities(net.phi_logits(features, net.u_condition(u, mode)))
+            q = core.pdf_1d(P_theta, u, mode) * core.pdf_1d(P_phi, v, mode) * core.INV_FOUR_PI
+        return q.cpu().numpy()
+
+    def sample_np(self, p, n, wi, xi, roughness=None) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) directions sampled from the EMA guide with (N, 2) uniforms, and their pdfs."""
+        torch, core, mode, net = self.torch, self.core, self.config.interpolation, self.inference
+        with torch.inference_mode():
+            P_theta, features = self._host_marginal(p, n, wi, roughness)
+            xi_t = torch.as_tensor(np.asarray(xi, np.float32), device=self.device)
+            u, pu = core.sample_1d(P_theta, xi_t[:, 0], mode)
+            P_phi = core.bin_densities(net.phi_logits(features, net.u_condition(u, mode)))
+            v, pv = core.sample_1d(P_phi, xi_t[:, 1], mode)
+            wo = core.square_to_sphere(u, v)
+        return wo.cpu().numpy(), (pu * pv * core.INV_FOUR_PI).cpu().numpy()
+
+    # ---- training ---------------------------------------------------------------------------------------------
+    def update(self, records) -> dict:
+        self.stats["passes"] += 1
+        spp = max(int(records.spp or 1), 1)
+        batch = self._select(records)
+        if batch is None:
+            self.stats["skipped_passes"] += 1
+            print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
+            return {"cache_seconds": 0.0}
+        self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
+        if self.nrc is not None:
+            F = self._nrc_targets(batch, spp)
+        else:
+            F = (batch["bsdf_cos"] * batch["Li"]).mean(dim=1)
+        self._df_steps(batch, F, spp)
+        return {"cache_seconds": self.timing["cache_train_seconds"] + self.timing["cache_query_seconds"],
+                **self.timing, "loss": self.last_loss, "df_steps": self.stats["df_steps"]}
+
+    def _select(self, records):
+        """Host tensors of the trainable records (vertices below max_train_depth, finite), or None."""
+        torch = self.torch
+        if not records.size:
+            return None
+        r = records.numpy()
+        keep = r["bounce"] < self.config.max_train_depth
+        finite = np.ones(len(keep), bool)
+        for name in ("p", "wi", "wo", "Li", "pdf", "bsdf_cos"):
+            a = r[name]
+            finite &= np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
+        finite &= r["pdf"] > 0
+        self.stats["dropped_nonfinite"] += int((keep & ~finite).sum())
+        keep &= finite
+        if not keep.any():
+            return None
+        self.stats["records"] += int(keep.sum())
+        t = lambda a: torch.as_tensor(np.ascontiguousarray(a[keep]), dtype=torch.float32, device=self.device)  # noqa: E731
+        out = {name: t(r[name]) for name in ("p", "n", "wi", "wo", "Li", "pdf", "bsdf_cos", "Ls_nee",
+                                           "albedo_diffuse", "albedo_specular", "next_p", "next_n",
+                                           "next_roughness", "next_albedo_diffuse", "next_albedo_specular",
+                                           "next_Le")}
+        out["roughness"] = t(r["roughness"]) if r.get("roughness") is not None else None
+        out["next_query"] = torch.as_tensor(r["next_query"][keep], device=self.device)
+        out["sample_index"] = r["sample_index"][keep]
+        return out
+
+    def _cache_inputs(self, p, n, wi, roughness, albedo_d, albedo_s):
+        return (self._position(p), wi, self._aux(n, roughness)[:, :3], albedo_d, albedo_s)
+
+    def _nrc_targets(self, b, spp):
+        """Train the cache on this pass's records, then rewrite the DF targets (mode 4, spec §11)."""
+        torch, c = self.torch, self.config
+        own = self._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"], b["albedo_specular"])
+        # L_s(x_k) estimate: NEE at x_k plus the BSDF-sampled tail, emission at x_k excluded (§10)
+        y = b["Ls_nee"] + b["bsdf_cos"] * b["Li"] / b["pdf"][:, None]
+        n = y.shape[0]
+        # a pass of spp samples is treated as spp of DF's 1-spp frames: one frame's plan, spp times
+        sizes = nrc_batch_plan(n // spp, max(int(c.nrc_batch_cap * self.scale), 128),
+                               max(int(c.nrc_min_batch * self.scale), 1), c.nrc_steps_per_frame) * spp
+        t0 = time.perf_counter()
+        order = torch.randperm(n, generator=self.generator).to(self.device)
+        start = 0
+        for size in sizes:
+            idx = order[start:start + size]
+            start += size
+            out = self.nrc.step(tuple(x[idx] for x in own), y[idx])
+            self.stats["nrc_steps"] += 1
+            self.stats["skipped_nonfinite_steps"] += int(bool(out.get("skipped", False)))
+        t1 = time.perf_counter()
+        self.timing["cache_train_seconds"] += t1 - t0
+        cache = self.nrc.ema.module
+        with torch.inference_mode():
+            S_own = cache(*own)
+            wi_next = -b["wo"]
+            nxt = self._cache_inputs(b["next_p"], b["next_n"], wi_next, b["next_roughness"],
+                                     b["next_albedo_diffuse"], b["next_albedo_specular"])
+            S_next = cache(*nxt)
+        self.stats["nrc_negative_clamped"] += int(((S_next < 0).any(dim=1) & b["next_query"]).sum())
+        self.timing["cache_query_seconds"] += time.perf_counter() - t1
+        return rewrite_targets(b["bsdf_cos"], b["Li"], b["next_Le"], b["next_query"], S_own, S_next,
+                               c.nrc_clamp_negative)
+
+    def _df_steps(self, b, F, spp):
+        torch, c, core = self.torch, self.config, self.core
+        n = F.shape[0]
+        sizes = batch_plan(n // spp, int(c.batch * self.scale), max(int(c.min_batch * self.scale), 1),
+                           c.steps_per_frame) * spp
+        if not sizes:
+            return
+        total = sum(sizes)
+        if c.training_subset == "random":
+            order = torch.randperm(n, generator=self.generator)[:total].to(self.device)
+        else:
+            order = torch.arange(total, device=self.device)
+        u, v = core.sphere_to_square(b["wo"])
+        aux = self._aux(b["n"], b["roughness"])
+        pos = self._position(b["p"])
+        u_cond = self.trainer.net.u_condition(u, c.interpolation)
+        start = 0
+        for size in sizes:
+            idx = order[start:start + size]
+            start += size
+            out = self.trainer.step(dict(pos=pos[idx], wi=b["wi"][idx], aux=aux[idx], u=u[idx], v=v[idx],
+                                         u_cond=u_cond[idx], F=F[idx], p=b["pdf"][idx]))
+            self.stats["df_steps"] += 1
+            self.stats["samples"] += size
+            if out.get("skipped"):
+                self.stats["skipped_nonfinite_steps"] += 1
+            else:
+                self.last_loss = float(out["loss"])
+
+    def end_training(self) -> dict:
+        """Free everything only training needs (raw weights, optimizer moments, the cache)."""
+        memory = self.memory()
+        self.trainer.net = None          # raw weights and their gradients
+        self.trainer.optimizers = []     # Adam moments and per-row step counters
+        self.nrc = None                  # the whole radiance cache
+        self.inference = self.trainer.ema.module
+        return {**self.stats, "memory_training": memory, "memory_guiding": self.memory()}
+
+    def memory(self) -> dict:
+        """Bytes held by the guide (supplement Table 4): the EMA networks that guide, the training
+        state of the method (raw weights, gradients, optimizer moments), and the cache (all of it)."""
+        def training_bytes(trainer, optimizers):
+            if trainer is None or trainer.net is None:
+                return 0
+            total = _tensor_bytes(trainer.net.parameters()) + _tensor_bytes(
+                prm.grad for prm in trainer.net.parameters() if prm.grad is not None)
+            for opt in optimizers:
+                total += _tensor_bytes(x for state in opt.state.values() for x in state.values()
+                                       if hasattr(x, "element_size"))
+            return total
+        cache = 0
+        if self.nrc is not None:
+            cache = _tensor_bytes(self.nrc.ema.module.parameters()) + training_bytes(self.nrc, [self.nrc.optimizer])
+        return {"method_inference": _tensor_bytes(self.trainer.ema.module.parameters()),
+                "method_training": training_bytes(self.trainer, self.trainer.optimizers), "cache": cache}
+
+
+def _tensor_bytes(tensors) -> int:
+    return int(sum(t.numel() * t.element_size() for t in tensors))
+
+
+def dr_zeros_2d(query):
+    import drjit as dr
+    import mitsuba as mi
+    return dr.zeros(mi.Point2f, dr.width(query.p))
+
+
+class DFN(DistributionFactorization):
+    name = "df-n"
+    variant_defaults = {"interpolation": "nearest"}
+
+
+class DFLNoCache(DistributionFactorization):
+    name = "df-l-nc"
+    variant_defaults = {"radiance_cache": False}
