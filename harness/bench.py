@@ -227,11 +227,12 @@ def bench_df(args) -> int:
               "guiding_cost_vs_pt_median": statistics.median(ratios), "stats": {k: v for k, v in frozen.items()
                                                                               if not k.startswith("memory")}}
     print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}")
-    print("Table 2 (ms per call) | batch | method inference | guide sample+pdf | method train step | "
-          "cache inference | cache train step | µs/query (inference) |")
+    print("Table 2 (ms per call): | batch | method inference | guide sample+pdf | method fwd | method bwd | "
+          "method train step | cache inference | cache fwd | cache bwd | cache train step | µs/query (inference) |")
     for r in table2:
-        print(f"| {r['batch']} | {r['df_infer_ms']:.2f} | {r['df_guide_ms']:.2f} | {r['df_train_ms']:.2f} | "
-              f"{r['nrc_infer_ms']:.2f} | {r['nrc_train_ms']:.2f} | {r['df_infer_us_per_query']:.2f} |")
+        print(f"| {r['batch']} | {r['df_infer_ms']:.2f} | {r['df_guide_ms']:.2f} | {r['df_forward_ms']:.2f} | "
+              f"{r['df_backward_ms']:.2f} | {r['df_train_ms']:.2f} | {r['nrc_infer_ms']:.2f} | {r['nrc_forward_ms']:.2f} | "
+              f"{r['nrc_backward_ms']:.2f} | {r['nrc_train_ms']:.2f} | {r['df_infer_us_per_query']:.2f} |")
     total = sum(parts.values())
     print(f"Table 3 ({args.train_passes} training passes of {args.spp} spp, s and share): "
           + ", ".join(f"{k} {v:.2f} ({100 * v / total:.0f}%)" for k, v in parts.items()))

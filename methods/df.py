@@ -49,6 +49,7 @@ v-seam variant, NRC modes other than 0 (``radiance_cache: false``) and 4.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
@@ -199,7 +200,8 @@ class DistributionFactorization(Guide):
         self.nrc = (df_core.NRCTrainer(lr=c.nrc_lr, l2=c.l2, ema_decay=c.nrc_ema_decay)
                     if c.radiance_cache else None)
         self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it (spec §13)
-        self.box = (np.zeros(3, np.float32), np.ones(3, np.float32))
+        # position box (centre, extent); the unit cube until prepare() sees the scene
+        self.box = (self.torch.full((3,), 0.5), self.torch.ones(3))
         self.scale = 1.0
         self.stats = {"passes": 0, "df_steps": 0, "nrc_steps": 0, "records": 0, "samples": 0,
                       "dropped_nonfinite": 0, "skipped_nonfinite_steps": 0, "skipped_passes": 0,
@@ -372,30 +374,37 @@ class DistributionFactorization(Guide):
                 **self.timing, "loss": self.last_loss, "df_steps": self.stats["df_steps"]}
 
     def _select(self, records):
-        """Host tensors of the trainable records (vertices below max_train_depth, finite), or None."""
+        """Tensors of the trainable records (vertices below max_train_depth, finite inputs, p > 0), or
+        None. Dr.Jit arrays cross to torch through DLPack (``.torch()``), so nothing is touched per
+        element in Python and CUDA records stay on the GPU."""
         torch = self.torch
         if not records.size:
             return None
-        r = records.numpy()
-        keep = r["bounce"] < self.config.max_train_depth
-        finite = np.ones(len(keep), bool)
+
+        def tensor(name):
+            value = getattr(records, name)
+            if value is None:
+                return None
+            x = value.torch().to(self.device)
+            return x.T if x.ndim == 2 else x
+
+        r = {name: tensor(name) for name in self.record_fields}
+        keep = r["bounce"].long() < self.config.max_train_depth
+        finite = r["pdf"] > 0
         for name in ("p", "wi", "wo", "Li", "pdf", "bsdf_cos"):
-            a = r[name]
-            finite &= np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
-        finite &= r["pdf"] > 0
+            x = r[name]
+            finite &= torch.isfinite(x).all(dim=1) if x.ndim == 2 else torch.isfinite(x)
         self.stats["dropped_nonfinite"] += int((keep & ~finite).sum())
         keep &= finite
-        if not keep.any():
+        n = int(keep.sum())
+        if n == 0:
             return None
-        self.stats["records"] += int(keep.sum())
-        t = lambda a: torch.as_tensor(np.ascontiguousarray(a[keep]), dtype=torch.float32, device=self.device)  # noqa: E731
-        out = {name: t(r[name]) for name in ("p", "n", "wi", "wo", "Li", "pdf", "bsdf_cos", "Ls_nee",
-                                           "albedo_diffuse", "albedo_specular", "next_p", "next_n",
-                                           "next_roughness", "next_albedo_diffuse", "next_albedo_specular",
-                                           "next_Le")}
-        out["roughness"] = t(r["roughness"]) if r.get("roughness") is not None else None
-        out["next_query"] = torch.as_tensor(r["next_query"][keep], device=self.device)
-        out["sample_index"] = r["sample_index"][keep]
+        self.stats["records"] += n
+        out = {name: (x[keep].float().contiguous() if x.dtype.is_floating_point else x[keep])
+               for name, x in r.items() if x is not None}
+        out["next_query"] = out["next_query"].bool()
+        out.setdefault("roughness", None)
+        out.setdefault("next_roughness", None)
         return out
 
     def _cache_inputs(self, p, n, wi, roughness, albedo_d, albedo_s):
@@ -489,6 +498,25 @@ class DistributionFactorization(Guide):
             cache = _tensor_bytes(self.nrc.ema.module.parameters()) + training_bytes(self.nrc, [self.nrc.optimizer])
         return {"method_inference": _tensor_bytes(self.trainer.ema.module.parameters()),
                 "method_training": training_bytes(self.trainer, self.trainer.optimizers), "cache": cache}
+
+
+    # ---- export (a later step moves inference into the Dr.Jit kernel) ---------------------------------
+    def export_weights(self) -> dict:
+        """Everything inference needs, as NumPy: the EMA networks' tensors (grid tables, bias-free MLP
+        matrices, keyed by module path), the position box, and the config (bins, encodings)."""
+        centre, extent = self.box
+        out = {f"net.{k}": v.detach().cpu().numpy().copy() for k, v in self.inference.state_dict().items()}
+        out.update({"box.centre": centre.cpu().numpy().copy(), "box.extent": extent.cpu().numpy().copy()})
+        out["config"] = dataclasses.asdict(self.config)
+        return out
+
+    def load_weights(self, weights: dict) -> None:
+        """Inverse of :meth:`export_weights` (the config must describe the same networks)."""
+        torch = self.torch
+        state = {k[4:]: torch.as_tensor(v) for k, v in weights.items() if k.startswith("net.")}
+        self.inference.load_state_dict(state)
+        self.box = (torch.as_tensor(weights["box.centre"], device=self.device),
+                    torch.as_tensor(weights["box.extent"], device=self.device))
 
 
 def _tensor_bytes(tensors) -> int:

@@ -876,8 +876,9 @@ def _timed(fn, repeats: int) -> float:
 def time_ops(batch_sizes: Iterable[int] = (2 ** 14, 2 ** 15, 2 ** 16, 2 ** 17, 2 ** 18), repeats: int = 3,
              mode: str = "linear", seed: int = 0) -> list[dict]:
     """Milliseconds per call: DF inference (θ + φ logits with the EMA net, inference_mode), the full guide
-    sample + pdf (:func:`guide_sample`), a DF training step (forward, backward, both optimizers, EMA), NRC
-    inference and an NRC training step. Random uniform positions (worst case for the grid caches)."""
+    sample + pdf (:func:`guide_sample`), the training forward (loss with autograd) and backward (timed as
+    forward+backward minus forward), a DF training step (forward, backward, both optimizers, EMA), and
+    the same for the NRC. Random uniform positions (worst case for the grid caches)."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     df, nrc = DFTrainer(mode), NRCTrainer()
@@ -901,7 +902,21 @@ def time_ops(batch_sizes: Iterable[int] = (2 ** 14, 2 ** 15, 2 ** 16, 2 ** 17, 2
             with torch.inference_mode():
                 guide_sample(df.guide, x["pos"], x["wi"], x["aux"], xi[0], xi[1], mode)
 
+        def df_forward():
+            for prm in df.net.parameters():
+                prm.grad = None
+            return df.loss(batch)
+
+        def nrc_forward():
+            for prm in nrc.net.parameters():
+                prm.grad = None
+            return nrc_loss(nrc.net(*nrc._args(nrc_in)), target)
+
         row = dict(batch=b, df_infer_ms=_timed(df_infer, repeats), df_guide_ms=_timed(df_guide, repeats),
+                   df_forward_ms=_timed(df_forward, repeats),
+                   df_backward_ms=_timed(lambda: df_forward().backward(), repeats) - _timed(df_forward, repeats),
+                   nrc_forward_ms=_timed(nrc_forward, repeats),
+                   nrc_backward_ms=_timed(lambda: nrc_forward().backward(), repeats) - _timed(nrc_forward, repeats),
                    df_train_ms=_timed(lambda: df.step(batch), repeats),
                    nrc_infer_ms=_timed(lambda: nrc.query(nrc_in), repeats),
                    nrc_train_ms=_timed(lambda: nrc.step(nrc_in, target), repeats))

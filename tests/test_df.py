@@ -209,6 +209,19 @@ def test_ema_weights_are_the_ones_used_for_guiding():
     assert g.inference is g.trainer.ema.module
 
 
+def test_exported_weights_reproduce_the_guide():
+    s, t, g = trained()
+    w = g.export_weights()
+    assert w["config"]["n_theta"] == 16 and w["net.theta_grid.table"].ndim == 2
+    assert not any(k.endswith("bias") for k in w)                       # bias-free MLPs, as DF
+    fresh = df.DistributionFactorization(**SMALL)
+    fresh.load_weights(w)
+    p, n, wi = queries(256, seed=8)
+    wo = -wi
+    assert np.array_equal(fresh.pdf_np(p, n, wi, wo), g.pdf_np(p, n, wi, wo))
+    assert not np.allclose(df.DistributionFactorization(**SMALL).pdf_np(p, n, wi, wo), g.pdf_np(p, n, wi, wo))
+
+
 def test_bad_records_are_dropped_counted_and_never_reach_the_networks():
     s, _ = scenes.load("cornell-box", 16, 16)
     g = df.DistributionFactorization(**SMALL, min_batch=1, nrc_min_batch=1, reference_pixels=256)

@@ -728,7 +728,8 @@ def test_fresh_df_guide_is_uniform():
 def test_time_ops_smoke():
     rows = df.time_ops(batch_sizes=(256,), repeats=1)
     assert len(rows) == 1 and rows[0]["batch"] == 256
-    assert all(rows[0][k] > 0 for k in ("df_infer_ms", "df_train_ms", "nrc_infer_ms", "nrc_train_ms"))
+    assert all(rows[0][k] > 0 for k in ("df_infer_ms", "df_train_ms", "nrc_infer_ms", "nrc_train_ms",
+                                        "df_forward_ms", "nrc_forward_ms"))
 
 
 def test_unknown_mode_is_rejected():
