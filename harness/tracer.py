@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness import backend
-from methods.base import (BASIC_RECORD_FIELDS, NEXT_VERTEX_FIELDS, RECORD_FIELDS, ConfigError, GuideVertex, Query,
+from methods.base import (BASIC_RECORD_FIELDS, NEE_SAMPLE_FIELDS, NEXT_VERTEX_FIELDS, RECORD_FIELDS, ConfigError, GuideVertex, Query,
                           Records, make_config)
 
 mi = backend.init()
@@ -184,6 +184,8 @@ class Tracer:
         w, h = (int(v) for v in film.crop_size())
         backend.check_memory(w * h * spp, BYTES_PER_PATH[mode + ("+records" if collect else "")], w, h, "render pass")
         self.guide_seconds = 0.0
+        override = self.guide.pass_nee()  # a guide may switch NEE per pass (PPG's kickstart)
+        self.nee = (self.config.nee if override is None else bool(override)) and self.analysis.nee_possible
         t0 = time.perf_counter()
         with dr.suspend_grad():
             sampler, spp = ADIntegrator.prepare(None, sensor=sensor, seed=seed, spp=spp, aovs=[])
@@ -209,7 +211,7 @@ class Tracer:
             sums = self._pixel_moments(L * weight, spp, w, h) if moments else None
             dr.eval(image, n_bad, sums)
             dr.sync_thread()  # kernel launches are asynchronous: wait, or "seconds" measures only the launch
-        stats.update(execution=mode, seconds=time.perf_counter() - t0, n_nonfinite=int(n_bad[0]),
+        stats.update(execution=mode, nee=self.nee, seconds=time.perf_counter() - t0, n_nonfinite=int(n_bad[0]),
                      samples=int(dr.width(state.L)), guide_seconds=self.guide_seconds)
         return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats,
                           moments=None if sums is None else np.array(sums).reshape(h, w, 2, 3).transpose(2, 0, 1, 3))
@@ -439,13 +441,26 @@ class Tracer:
                 emitted=emitted, emitted_raw=dr.select(_finite(raw), raw, 0.0), nee=nee_L,
                 record=guided & ~sampled_delta & (beta_max != 0.0) & ~bad_beta, p=si.p, n=si.sh_frame.n,
                 wi=si.to_world(si.wi), wo=wo, pdf=pdf_wo, bsdf_cos=f_wo, beta_next=beta_next)
+            # the light sample itself (PPG's kickstart splats it as a record of its own)
+            nee_sample = None if not self.nee else (
+                ds_em.d, dr.select(active_em & ~ds_em.delta, ds_em.pdf, 0.0), em_weight * ds_em.pdf * mis_em, f_em)
             self._vertex_properties(out, si, bsdf, s.beta, nee_L, smooth & active & si.is_valid(),
-                                    (p_bsdf_wo, p_guide_wo) if self.guided else (bs.pdf, mi.Float(0.0)))
+                                    (p_bsdf_wo, p_guide_wo) if self.guided else (bs.pdf, mi.Float(0.0)), nee_sample)
         return new, out
 
-    def _vertex_properties(self, out, si, bsdf, beta, nee_L, query, pdfs):
+    def _vertex_properties(self, out, si, bsdf, beta, nee_L, query, pdfs, nee_sample=None):
         """The optional record fields the guide asked for (Records), added to the bounce's outputs."""
         wanted = self._record_fields()
+        if wanted & NEE_SAMPLE_FIELDS:
+            if nee_sample is None:  # no NEE in this pass
+                zero = dr.zeros(mi.Float, dr.width(si.p))
+                out["nee_wo"], out["nee_pdf"] = dr.zeros(mi.Vector3f, dr.width(si.p)), zero
+                out["nee_Li"], out["nee_bsdf_cos"] = mi.Spectrum(zero), mi.Spectrum(zero)
+            else:
+                d, pdf, Li, fcos = nee_sample
+                ok = (pdf > 0) & _finite(Li) & _finite(fcos) & dr.isfinite(pdf)
+                out["nee_wo"], out["nee_pdf"] = d, dr.select(ok, pdf, 0.0)
+                out["nee_Li"], out["nee_bsdf_cos"] = dr.select(ok, Li, 0.0), dr.select(ok, fcos, 0.0)
         if "pdf_bsdf" in wanted or "pdf_guide" in wanted:
             out["pdf_bsdf"], out["pdf_guide"] = pdfs
         if "Ls_nee" in wanted:

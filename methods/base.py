@@ -33,7 +33,9 @@ BASIC_RECORD_FIELDS = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", 
 # Properties of the vertex x_{k+1} that the record's ray hit (for radiance caches, DF's NRC).
 NEXT_VERTEX_FIELDS = frozenset({"next_query", "next_p", "next_n", "next_roughness", "next_albedo_diffuse",
                                 "next_albedo_specular", "next_Le"})
-RECORD_FIELDS = BASIC_RECORD_FIELDS | NEXT_VERTEX_FIELDS | frozenset(
+# The NEE sample taken at the record's vertex (direction, light pdf, MIS-weighted radiance, f·cos there).
+NEE_SAMPLE_FIELDS = frozenset({"nee_wo", "nee_pdf", "nee_Li", "nee_bsdf_cos"})
+RECORD_FIELDS = BASIC_RECORD_FIELDS | NEXT_VERTEX_FIELDS | NEE_SAMPLE_FIELDS | frozenset(
     {"beta", "pdf_bsdf", "pdf_guide", "roughness", "albedo_diffuse", "albedo_specular", "Ls_nee"})
 
 
@@ -77,7 +79,9 @@ class Records:
     ``next_*`` describe the vertex x_{k+1} that wo hit: ``next_query`` is True where it is a surface
     with a smooth lobe (False for misses, delta-only surfaces and paths stopped by Russian roulette),
     ``next_Le`` its emission as ``record_target`` counts it, divided by β_{k+1} (so Li = next_Le +
-    what came after), and position, shading normal, roughness and albedos as above. ``sample_index``
+    what came after), and position, shading normal, roughness and albedos as above. ``nee_*`` describe
+    the light sample drawn at x_k: its direction, solid-angle pdf (0 where there was none, for delta
+    lights, or in a pass without NEE), radiance Le·w_l (MIS-weighted as rendered) and f·cos there. ``sample_index``
     is the lane: pixel ``sample_index // spp`` in row-major order.
     """
     p: Any = None
@@ -103,6 +107,10 @@ class Records:
     next_albedo_diffuse: Any = None
     next_albedo_specular: Any = None
     next_Le: Any = None
+    nee_wo: Any = None
+    nee_pdf: Any = None
+    nee_Li: Any = None
+    nee_bsdf_cos: Any = None
     size: int = 0
     spp: int = 0            # samples per pixel of the pass that produced the records
     counts: dict = dataclasses.field(default_factory=dict)
@@ -184,6 +192,11 @@ class Guide:
     #: only on the others, which lets a conditional model run once per lane (DF's φ-network).
     @property
     def fixed_bsdf_fraction(self):
+        return None
+
+    def pass_nee(self):
+        """None (the tracer's ``nee`` setting holds), or True/False: NEE for the coming pass (PPG's
+        kickstart turns it on only while little has been learned). Asked before every pass."""
         return None
 
     def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:

@@ -33,7 +33,8 @@ Options (:class:`PPGConfig`):
   (1/σ̂²_k, the PPG code's weights). Groups are PPG iterations (``image_group`` from :meth:`update`)
   and the render passes, which the runner sums separately (:meth:`Guide.combine_images`).
 * NEE interaction (spec §9): the tracer's ``record_target`` (``weighted`` / ``full`` / ``indirect``)
-  decides what a record's L_i holds; PPG needs nothing of its own for these.
+  decides what a record's L_i holds (PPG's ``always`` = ``indirect``, ``never`` = tracer ``nee: false``);
+  ``nee_mode: kickstart`` is the PPG code's own mode (see the deviations below).
 
 Safeguards (spec §13): records with p <= 0 or non-finite/negative acc or f·cos are rejected and
 counted; L_c = acc_c/β_c only where β_c·p > 1e-4 (anti-firefly); enormous finite values are kept and
@@ -52,12 +53,14 @@ Deviations from the spec, and why:
   passes only. Delta-lobe and null records do not train α (the tracer never records delta vertices).
 * ``discard``/``inversevar`` combine the harness's groups: with an spp budget the final group is the
   render share of the budget, not PPG's extended final iteration.
+* NEE interaction, the PPG code's ``kickstart`` (``nee_mode: kickstart``, spec §9): NEE is on for a pass
+  while the spp at its iteration's start is below ``kickstart_spp`` (128), off afterwards and in the
+  render passes (a guide may switch the tracer's NEE per pass, :meth:`Guide.pass_nee`); while it is on,
+  every record has weight 0.5 and each light sample adds a record (ω_l, L̂ = Le·w_l, p = p_l, weight
+  0.5). Deviation: the light-sample records skip the β·p anti-firefly test (their throughput is not
+  recorded) and never train the learned α. Radiance target only.
 
-Left out: the NEE ``kickstart`` mode: it needs NEE switched on and off per pass inside one run (the
-harness runs one tracer configuration per cell, the same for every method) and extra training records
-at the NEE direction with p = p_l and weight 0.5, which the tracer does not produce (Records hold
-``Ls_nee``, the NEE radiance at x_k, but not its direction or light pdf); ``weighted`` covers the
-practical preset. The 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
+Left out: the 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
 default). The optional S-tree memory cap (off by default in the spec).
 
 Conventions (spec §3, §5): the square is the cylindrical equal-area map of the full sphere,
@@ -723,7 +726,7 @@ class SelectionAdam:
 
 
 # ---- the guide -----------------------------------------------------------------------------------------------
-from methods.base import ConfigError, Guide, GuideConfig, GuideVertex  # noqa: E402
+from methods.base import NEE_SAMPLE_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, Records  # noqa: E402
 
 DISTRIBUTIONS = ("radiance", "simple", "full")
 SPATIAL_FILTERS = ("stochastic", "box", "nearest")
@@ -731,6 +734,7 @@ DIRECTIONAL_FILTERS = ("box", "nearest")
 SELECTIONS = ("fixed", "learned")
 SELECTION_LOSSES = ("kl", "var")
 COMBINATIONS = ("all", "discard", "inversevar", "inversevar_code")
+NEE_MODES = ("tracer", "kickstart")
 FIREFLY_BETA_PDF = 1e-4  # spec §6.2: L_c only where β_{k+1,c}·p > 1e-4 (PPG commit 368a449)
 
 
@@ -753,6 +757,8 @@ class PPGConfig(GuideConfig):
     spatial_filter: str = "stochastic"  # stochastic (jitter within the record's leaf box) | box | nearest
     directional_filter: str = "box"     # box (square of the receiving leaf's size) | nearest
     combination: str = "all"            # all (harness equal weight) | discard | inversevar | inversevar_code
+    nee_mode: str = "tracer"            # tracer (its nee/record_target hold) | kickstart (PPG code, spec §9)
+    kickstart_spp: int = 128            # kickstart: NEE while the spp at the iteration's start is below this
     seed: int = 0                       # seeds the spatial-filter jitter
 
     def __post_init__(self):
@@ -768,8 +774,13 @@ class PPGConfig(GuideConfig):
             raise ConfigError(f"selection_max_steps must be >= 1, got {self.selection_max_steps}")
         for key, allowed in (("selection", SELECTIONS), ("selection_loss", SELECTION_LOSSES),
                              ("distribution", DISTRIBUTIONS), ("spatial_filter", SPATIAL_FILTERS),
-                             ("directional_filter", DIRECTIONAL_FILTERS), ("combination", COMBINATIONS)):
+                             ("directional_filter", DIRECTIONAL_FILTERS), ("combination", COMBINATIONS),
+                             ("nee_mode", NEE_MODES)):
             _choice(key, getattr(self, key), allowed)
+        if self.nee_mode == "kickstart" and self.distribution != "radiance":
+            raise ConfigError("nee_mode 'kickstart' is PPG's radiance-target mode; use distribution 'radiance'")
+        if not self.kickstart_spp >= 0:
+            raise ConfigError(f"kickstart_spp must be >= 0, got {self.kickstart_spp}")
 
 
 class PPG(Guide):
@@ -791,7 +802,12 @@ class PPG(Guide):
             fields.add("sample_index")          # the pixel of the record, for I_px (and the α loss)
         if c.selection == "learned":
             fields.add("pdf_bsdf")
+        if c.nee_mode == "kickstart":
+            fields |= NEE_SAMPLE_FIELDS | {"sample_index"}
         self.record_fields = frozenset(fields)
+        self._spp_total = 0                     # spp rendered so far (training passes)
+        self._iteration_start_spp = 0           # ... when the current iteration started (kickstart)
+        self._pass_nee = None                   # what pass_nee() answered for the pass being rendered
         self.image_moments = c.combination.startswith("inversevar")
         self.stree = None
         self.sampling = None
@@ -834,20 +850,52 @@ class PPG(Guide):
         self._image_sum = image if self._image_sum is None else self._image_sum + image
         self._image_spp += spp
 
+    def pass_nee(self):
+        """kickstart (spec §9): NEE on while the spp at the start of the iteration is below
+        ``kickstart_spp``, off afterwards (also for the render passes, as the PPG code)."""
+        self._pass_nee = None
+        if self.config.nee_mode == "kickstart":
+            self._pass_nee = self._iteration_start_spp < self.config.kickstart_spp
+        return self._pass_nee
+
     def update(self, records) -> dict:
         import mitsuba as mi
         group = self.iteration                  # the iteration that rendered this pass
         if records.size and not self.fallback:
-            self._train(records)
+            if self._pass_nee and records.nee_pdf is not None:
+                # kickstart with NEE: every record at weight 0.5, plus one record per light sample
+                self._train(records, weight_scale=0.5)
+                nee = self._nee_records(records)
+                if nee is not None:
+                    self._train(nee, weight_scale=0.5, train_selection=False)
+            else:
+                self._train(records)
             self._upload_alpha(mi)
         self.passes_in_iteration += 1
         self._spp = records.spp or 1
+        self._spp_total += self._spp
         if self.passes_in_iteration >= 2 ** self.iteration:
             self._finish_iteration()
         return {"iteration": self.iteration, "image_group": group,
                 "leaves": int((self.stree.child[:, 0] < 0).sum())}
 
-    def _train(self, records) -> None:
+    @staticmethod
+    def _nee_records(records):
+        """kickstart's extra records (spec §9): at x_k, direction ω_l, L̂ = Le·w_l, p = p_l; the
+        "throughput" β_k·f·cos/p_l is not recorded, so β is 1 (the anti-firefly test is skipped)."""
+        import drjit as dr
+        import mitsuba as mi
+        idx = dr.compress(records.nee_pdf > 0)
+        m = dr.width(idx)
+        if m == 0:
+            return None
+        take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
+        return Records(p=take(records.p), wo=take(records.nee_wo), pdf=take(records.nee_pdf), Li=take(records.nee_Li),
+                       bsdf_cos=take(records.nee_bsdf_cos), beta=dr.full(mi.Color3f, 1.0, m),
+                       pdf_guide=dr.zeros(mi.Float, m), pdf_bsdf=dr.zeros(mi.Float, m),
+                       sample_index=take(records.sample_index), size=m, spp=records.spp)
+
+    def _train(self, records, weight_scale: float = 1.0, train_selection: bool = True) -> None:
         import drjit as dr
         import mitsuba as mi
         c = self.config
@@ -868,7 +916,7 @@ class PPG(Guide):
         target = self._target(r, radiance, fcos, relative, pdf)
         with np.errstate(over="ignore", invalid="ignore"):
             value = np.where(valid, target / pdf, 0.0)
-        weight = valid.astype(np.float64)
+        weight = valid.astype(np.float64) * weight_scale
         uv = dir_to_square_np(r["wo"])
         st = self._device[0]
         own = None
@@ -877,7 +925,7 @@ class PPG(Guide):
             x = r["p"][keep]
             _, _, size = self.stree.lookup(x)
             rec, tree, share = self.stree.box_overlaps(x, size)
-            self.building.splat(tree, uv[keep][rec], value[keep][rec], share, c.directional_filter)
+            self.building.splat(tree, uv[keep][rec], value[keep][rec], share * weight_scale, c.directional_filter)
         else:
             x = records.p
             if c.spatial_filter == "stochastic":  # jitter within the record's own leaf box
@@ -890,7 +938,7 @@ class PPG(Guide):
         self.stats["records"] += int(records.size)
         self.stats["splatted"] += int(np.sum(valid & np.isfinite(value) & (value > 0)))
         self.stats["rejected"] += int(np.sum(~valid))
-        if c.selection == "learned" and self.built:
+        if c.selection == "learned" and self.built and train_selection:
             if own is None:
                 own = device_stree_lookup(mi, dr, st, records.p, True)
             product = np.mean(radiance * fcos, axis=1) if relative is None else relative
@@ -912,6 +960,7 @@ class PPG(Guide):
     def end_training(self) -> dict:
         if self.passes_in_iteration and self.passes_in_iteration >= self.passes_last_built:
             self._finish_iteration(start_next=False)
+        self._iteration_start_spp = self._spp_total   # the render phase is the final iteration
         if not self.built and not self.fallback:
             warnings.warn(f"{self.name}: no training record carried energy; guiding falls back to BSDF sampling",
                           RuntimeWarning, stacklevel=2)
@@ -931,6 +980,7 @@ class PPG(Guide):
         self.passes_last_built = self.passes_in_iteration
         self.iteration += 1
         self.passes_in_iteration = 0
+        self._iteration_start_spp = self._spp_total
         if self._image_spp:
             self._estimate = pixel_estimate(self._image_sum / self._image_spp).reshape(-1, 3)
         if start_next:
