@@ -23,8 +23,10 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m "" 
 
+# extra options for the sweep, e.g. make reproduce ARGS="--set 'methods=[pt, ppg, vapg]'"
+ARGS ?=
 reproduce: $(STAMP)
-	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml
+	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml $(ARGS)
 	@echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)"
 
 thresholds: $(STAMP)
