@@ -174,6 +174,29 @@ def test_trained_guide_pdf_integrates_to_one_and_matches_its_sampler(interpolati
         assert stats.chisquare(o, e * o.sum() / e.sum())[1] > 1e-3
 
 
+def test_df_n_passes_the_shared_mitsuba_chi2_contract():
+    """DF-N through tests/chi2.py (mitsuba.chi2.ChiSquareTest, spherical domain), as PPG: its pdf is
+    constant on 16 x 32 cells that the 32 x 32 bins align with; 16 x 16 quadrature points per bin keep
+    the weight of the bin edges, where the pdf jumps, small. (DF-L's conditional follows the triangle
+    wave's 1/1024 period in u, finer than the test's in-bin quadrature; it is tested above with exact
+    cell masses.)"""
+    from chi2 import assert_sphere_sampler
+    s, t, g = trained(interpolation="nearest")
+    for p, n, wi in zip(*queries(2, seed=6)):
+        rep = lambda x, m: np.repeat(x[None], m, 0)  # noqa: E731
+
+        def sample(u2, p=p, n=n, wi=wi):
+            xi = np.array(u2).T
+            wo, pdf = g.sample_np(rep(p, len(xi)), rep(n, len(xi)), rep(wi, len(xi)), xi)
+            return mi.Vector3f(wo.T.copy()), mi.Float(pdf)
+
+        def pdf(wo, p=p, n=n, wi=wi):
+            d = np.array(wo).T
+            return mi.Float(g.pdf_np(rep(p, len(d)), rep(n, len(d)), rep(wi, len(d)), d))
+        test = assert_sphere_sampler(sample, pdf, label="df-n", res=32, ires=16, sample_count=500_000)
+        assert test.pdf_sum == pytest.approx(1.0, abs=0.01)
+
+
 def test_vertex_batch_through_drjit_matches_host_evaluation():
     s, t, g = trained()
     p, n, wi = queries(512, seed=3)
