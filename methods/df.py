@@ -248,15 +248,14 @@ class DistributionFactorization(Guide):
         return 0.5 + (p - centre) / extent
 
     def _aux(self, n, roughness):
+        """Normal angles and the roughness feature; r = sqrt(alpha_GGX) for microfacet lobes, 1
+        (diffuse) where the BSDF has no alpha or the tracer sent no roughness (spec §6)."""
         torch = self.torch
-        theta_n = torch.acos(torch.clamp(n[:, 2], -1.0, 1.0)) / math.pi
-        phi_n = torch.atan2(n[:, 1], n[:, 0])
-        phi_n = torch.where(phi_n < 0, phi_n + 2 * math.pi, phi_n) / (2 * math.pi)
         if roughness is None:
-            r = torch.ones_like(theta_n)
-        else:  # sqrt(alpha_GGX) for microfacet lobes; 1 (diffuse) where the BSDF has no alpha
+            r = torch.ones_like(n[:, 0])
+        else:
             r = torch.where(roughness > 0, torch.sqrt(torch.clamp(roughness, min=0.0)), torch.ones_like(roughness))
-        return torch.stack([theta_n, phi_n, 1.0 - torch.exp(-r)], dim=1)
+        return self.core.aux_features(n, r)
 
     def _vec(self, x):
         return self.torch.stack([x.x.torch(), x.y.torch(), x.z.torch()], dim=1).to(self.device)
@@ -273,47 +272,19 @@ class DistributionFactorization(Guide):
             aux = self._aux(self._vec(query.n),
                             None if query.roughness is None else query.roughness.torch().to(self.device))
             xi_u, xi_v = u2.x.torch().to(self.device), u2.y.torch().to(self.device)
-            if pick is None:  # both directions needed: evaluate the conditional at both
-                pick_t = None
-            else:
-                pick_t = pick.torch().to(self.device).bool()
-            net = self.inference
-            theta_logits, features = net.theta_logits_and_phi_features(pos, wi, aux)  # one grid lookup
-            P_theta = core.bin_densities(theta_logits)
-            u_g, _ = core.sample_1d(P_theta, xi_u, mode)
-            u_b, v_b = core.sphere_to_square(self._vec(wo_bsdf))
-            if pick_t is None:
-                P_phi_g = core.bin_densities(net.phi_logits(features, net.u_condition(u_g, mode)))
-                v_g, pv_g = core.sample_1d(P_phi_g, xi_v, mode)
-                pdf_wo = core.pdf_1d(P_theta, u_g, mode) * pv_g * core.INV_FOUR_PI
-                P_phi_b = core.bin_densities(net.phi_logits(features, net.u_condition(u_b, mode)))
-                pdf_bsdf = core.pdf_1d(P_theta, u_b, mode) * core.pdf_1d(P_phi_b, v_b, mode) * core.INV_FOUR_PI
-            else:
-                # one φ pass at the u that will be used: the guide's own sample or the BSDF sample's
-                u = torch.where(pick_t, u_g, u_b)
-                P_phi = core.bin_densities(net.phi_logits(features, net.u_condition(u, mode)))
-                v_g, _ = core.sample_1d(P_phi, xi_v, mode)
-                v = torch.where(pick_t, v_g, v_b)
-                pdf_wo = pdf_bsdf = core.pdf_1d(P_theta, u, mode) * core.pdf_1d(P_phi, v, mode) * core.INV_FOUR_PI
-            wo = core.square_to_sphere(u_g, v_g)
-            pdf_nee = self._pdf_nee(net, P_theta, features, self._vec(wo_nee))
+            # strategy chosen first (pick): one φ pass at the u that will be used, the guide's own
+            # sample or the BSDF sample's (spec §7), and one more at the light direction
+            guided = torch.ones_like(xi_u, dtype=torch.bool) if pick is None else pick.torch().to(self.device).bool()
+            wo_b = self._vec(wo_bsdf)
+            wo, pdf_wo, pdf_nee = core.guide_vertex(self.inference, pos, wi, aux, xi_u, xi_v, guided, wo_b, mode,
+                                                    wo_nee=self._vec(wo_nee))
+            pdf_bsdf = pdf_wo
+            if pick is None:  # no strategy choice given: the pdf at the BSDF direction too
+                pdf_bsdf = core.guide_pdf(self.inference, pos, wi, aux, wo_b, mode)
         to_mi = lambda x: mi.Float(x.float().contiguous().cpu().clone())  # noqa: E731 (own buffers)
         return GuideVertex(alpha=dr.full(mi.Float, self.fixed_bsdf_fraction, m),
                            wo=mi.Vector3f(to_mi(wo[:, 0]), to_mi(wo[:, 1]), to_mi(wo[:, 2])),
                            pdf_wo=to_mi(pdf_wo), pdf_bsdf=to_mi(pdf_bsdf), pdf_nee=to_mi(pdf_nee))
-
-    def _pdf_nee(self, net, P_theta, features, wo_nee):
-        """Guide pdf at the light direction: θ output reused, a second φ pass on lanes that have one."""
-        torch, core, mode = self.torch, self.core, self.config.interpolation
-        out = torch.zeros(wo_nee.shape[0], device=wo_nee.device)
-        has = (wo_nee * wo_nee).sum(dim=1) > 0.5  # the tracer passes 0 where no light was sampled
-        if not bool(has.any()):
-            return out
-        idx = torch.nonzero(has).squeeze(1)
-        u_l, v_l = core.sphere_to_square(wo_nee[idx])
-        P_phi_l = core.bin_densities(net.phi_logits(features[idx], net.u_condition(u_l, mode)))
-        out[idx] = core.pdf_1d(P_theta[idx], u_l, mode) * core.pdf_1d(P_phi_l, v_l, mode) * core.INV_FOUR_PI
-        return out
 
     def sample(self, query, u2, active):
         g = self.vertex(query, u2, query.wi, query.wi, active)
@@ -325,35 +296,25 @@ class DistributionFactorization(Guide):
     def bsdf_fraction(self, query, active):
         return self.fixed_bsdf_fraction
 
-    def _host_marginal(self, p, n, wi, roughness):
-        """θ densities and φ features of the EMA guide at (N, 3) NumPy inputs (call in inference mode)."""
-        torch = self.torch
-        t = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
-        aux = self._aux(t(n), None if roughness is None else t(roughness))
-        theta_logits, features = self.inference.theta_logits_and_phi_features(self._position(t(p)), t(wi), aux)
-        return self.core.bin_densities(theta_logits), features
+    def _host_inputs(self, p, n, wi, roughness):
+        t = lambda a: self.torch.as_tensor(np.asarray(a, np.float32), device=self.device)  # noqa: E731
+        return self._position(t(p)), t(wi), self._aux(t(n), None if roughness is None else t(roughness))
 
     def pdf_np(self, p, n, wi, wo, roughness=None) -> np.ndarray:
         """Solid-angle pdf of the EMA guide at (N, 3) NumPy inputs (tests, plots)."""
-        torch, core, mode, net = self.torch, self.core, self.config.interpolation, self.inference
-        with torch.inference_mode():
-            P_theta, features = self._host_marginal(p, n, wi, roughness)
-            u, v = core.sphere_to_square(torch.as_tensor(np.asarray(wo, np.float32), device=self.device))
-            P_phi = core.bin_densities(net.phi_logits(features, net.u_condition(u, mode)))
-            q = core.pdf_1d(P_theta, u, mode) * core.pdf_1d(P_phi, v, mode) * core.INV_FOUR_PI
+        with self.torch.inference_mode():
+            wo_t = self.torch.as_tensor(np.asarray(wo, np.float32), device=self.device)
+            q = self.core.guide_pdf(self.inference, *self._host_inputs(p, n, wi, roughness), wo_t,
+                                    self.config.interpolation)
         return q.cpu().numpy()
 
     def sample_np(self, p, n, wi, xi, roughness=None) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) directions sampled from the EMA guide with (N, 2) uniforms, and their pdfs."""
-        torch, core, mode, net = self.torch, self.core, self.config.interpolation, self.inference
-        with torch.inference_mode():
-            P_theta, features = self._host_marginal(p, n, wi, roughness)
-            xi_t = torch.as_tensor(np.asarray(xi, np.float32), device=self.device)
-            u, pu = core.sample_1d(P_theta, xi_t[:, 0], mode)
-            P_phi = core.bin_densities(net.phi_logits(features, net.u_condition(u, mode)))
-            v, pv = core.sample_1d(P_phi, xi_t[:, 1], mode)
-            wo = core.square_to_sphere(u, v)
-        return wo.cpu().numpy(), (pu * pv * core.INV_FOUR_PI).cpu().numpy()
+        with self.torch.inference_mode():
+            xi_t = self.torch.as_tensor(np.asarray(xi, np.float32), device=self.device)
+            wo, pdf, _, _ = self.core.guide_sample(self.inference, *self._host_inputs(p, n, wi, roughness),
+                                                   xi_t[:, 0], xi_t[:, 1], self.config.interpolation)
+        return wo.cpu().numpy(), pdf.cpu().numpy()
 
     # ---- training ---------------------------------------------------------------------------------------------
     def update(self, records) -> dict:
@@ -408,7 +369,7 @@ class DistributionFactorization(Guide):
         return out
 
     def _cache_inputs(self, p, n, wi, roughness, albedo_d, albedo_s):
-        return (self._position(p), wi, self._aux(n, roughness)[:, :3], albedo_d, albedo_s)
+        return (self._position(p), wi, self._aux(n, roughness), albedo_d, albedo_s)
 
     def _nrc_targets(self, b, spp):
         """Train the cache on this pass's records, then rewrite the DF targets (mode 4, spec §11)."""

@@ -834,9 +834,14 @@ def guide_vertex(net: DFNetwork, pos, wi, aux, xi_u, xi_v, guided, wo_bsdf, mode
     q = pdf_1d(P_theta, u, mode) * pdf_1d(P_phi, v, mode) * INV_FOUR_PI
     if wo_nee is None:
         return wo, q
-    u_l, v_l = sphere_to_square(wo_nee)
-    P_phi_l = bin_densities(net.phi_logits(phi_feat, net.u_condition(u_l, mode)))
-    return wo, q, pdf_1d(P_theta, u_l, mode) * pdf_1d(P_phi_l, v_l, mode) * INV_FOUR_PI
+    # the tracer passes a zero vector where no light was sampled: those lanes need no φ pass
+    q_l = torch.zeros_like(q)
+    idx = torch.nonzero((wo_nee * wo_nee).sum(dim=1) > 0.5).squeeze(1)
+    if idx.numel():
+        u_l, v_l = sphere_to_square(wo_nee[idx])
+        P_phi_l = bin_densities(net.phi_logits(phi_feat[idx], net.u_condition(u_l, mode)))
+        q_l[idx] = pdf_1d(P_theta[idx], u_l, mode) * pdf_1d(P_phi_l, v_l, mode) * INV_FOUR_PI
+    return wo, q, q_l
 
 
 # ==== input helpers (§6) ==================================================================================

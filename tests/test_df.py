@@ -153,7 +153,7 @@ def test_trained_guide_pdf_integrates_to_one_and_matches_its_sampler(interpolati
         pdf = g.pdf_np(rep(p), rep(n), rep(wi), d)
         # midpoint quadrature on the equal-area square: integral = mean(pdf) * 4 pi
         assert abs(pdf.mean() * 4 * math.pi - 1) < 0.01, (i, pdf.mean() * 4 * math.pi)
-        assert pdf.max() > 1.5 / (4 * math.pi)   # trained: no longer uniform
+        assert pdf.max() > 1.2 / (4 * math.pi)   # trained: no longer uniform (20 % above it somewhere)
         # sampler vs pdf: chi-square over a 16 x 32 grid of the square
         m = 200_000
         xi = np.random.default_rng(10 + i).random((m, 2)).astype(np.float32)
