@@ -128,6 +128,29 @@ def _interaction(si) -> mi.Interaction3f:
     return it
 
 
+def bsdf_roughness(bsdf, si, active):
+    """Per-lane roughness on the microfacet alpha scale, the ``roughness`` of queries and records.
+
+    A lane whose BSDF has a glossy lobe gets its alpha: the "alpha" attribute of the rough plugins
+    (roughconductor, roughplastic, roughdielectric, ...), the square of ``principled``'s "roughness"
+    (Mitsuba's principled alpha is roughness², so a guide's sqrt gives back the roughness itself), or
+    sqrt(alpha_u·alpha_v) for anisotropic microfacets. A lane with a diffuse lobe and no glossy one
+    (diffuse, smooth plastic's base) gets 1, the roughest value; delta-only lanes, inactive lanes and
+    glossy BSDFs that expose none of these attributes (blendbsdf, for one) get 0. Flags and attributes
+    are read per lane, so a wavefront of mixed BSDFs needs no host-side loop."""
+    flags = bsdf.flags()
+    glossy = active & mi.has_flag(flags, mi.BSDFFlags.Glossy)
+    diffuse = active & mi.has_flag(flags, mi.BSDFFlags.Diffuse)
+    alpha = bsdf.eval_attribute_1("alpha", si, glossy)
+    # An absent attribute reads as 0, so each fallback is looked up only where the previous found none.
+    missing = glossy & (alpha == 0.0)
+    alpha = dr.select(missing, dr.square(bsdf.eval_attribute_1("roughness", si, missing)), alpha)
+    missing = glossy & (alpha == 0.0)
+    anisotropic = dr.sqrt(bsdf.eval_attribute_1("alpha_u", si, missing) * bsdf.eval_attribute_1("alpha_v", si, missing))
+    alpha = dr.select(missing, anisotropic, alpha)
+    return dr.select(glossy, alpha, dr.select(diffuse, mi.Float(1.0), mi.Float(0.0)))
+
+
 def _finite(x):
     return dr.all(dr.isfinite(x))
 
@@ -363,7 +386,7 @@ class Tracer:
         if self.guided:
             u_select = sampler.next_1d()
             query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
-                          roughness=bsdf.eval_attribute_1("alpha", si, guided) if self.product else None)
+                          roughness=bsdf_roughness(bsdf, si, guided) if self.product else None)
             wo_em = si.to_world(wo_em_local) if self.nee else dr.zeros(mi.Vector3f)
             # A guide whose alpha is a constant lets the strategy be chosen before the call, so a host
             # guide evaluates its conditional once per lane: at its own sample or at the BSDF's.
@@ -469,7 +492,7 @@ class Tracer:
         if need_next:
             out["query"] = query
         if need_next or "roughness" in wanted:
-            out["roughness"] = bsdf.eval_attribute_1("alpha", si, query)
+            out["roughness"] = bsdf_roughness(bsdf, si, query)
         if need_next or "albedo_diffuse" in wanted or "albedo_specular" in wanted:
             out["albedo_diffuse"] = mi.Spectrum(bsdf.eval_diffuse_reflectance(si, query))
             out["albedo_specular"] = mi.Spectrum(bsdf.eval_attribute("specular_reflectance", si, query))

@@ -49,7 +49,12 @@ class Query:
     p: Any   # mi.Point3f: vertex position
     n: Any   # mi.Vector3f: shading normal
     wi: Any  # mi.Vector3f: unit direction towards the previous vertex (Mitsuba's si.wi, in world space)
-    roughness: Any = None  # mi.Float: the BSDF's "alpha" (0 where it has none); only for product_inputs
+    # mi.Float, only for product_inputs: roughness on the microfacet alpha scale, per lane (see
+    # harness.tracer.bsdf_roughness): a glossy lobe's alpha (principled: roughness², anisotropic:
+    # sqrt(alpha_u·alpha_v)), 1 for a diffuse BSDF without a glossy lobe, 0 for delta-only BSDFs and
+    # glossy ones exposing no roughness attribute. None where the tracer skips product inputs because
+    # every surface is diffuse, i.e. where every lane would get 1.
+    roughness: Any = None
 
 
 @dataclass
@@ -73,13 +78,16 @@ class Records:
     Optional fields: ``beta`` is the throughput after sampling wo (β_{k+1}, before Russian roulette,
     so ``Li * beta`` is the record's contribution to its pixel sample); ``pdf_bsdf`` / ``pdf_guide``
     are the two mixture components at wo (``pdf_guide`` 0 for unguided sampling); ``roughness`` is
-    the BSDF's "alpha" attribute (0 where it has none); ``albedo_diffuse`` / ``albedo_specular`` are
+    what ``Query.roughness`` carries (the microfacet alpha of a glossy lobe, principled: roughness²;
+    1 for a diffuse BSDF without a glossy lobe; 0 for delta-only BSDFs), sent also where the tracer
+    leaves it out of the queries (an all-diffuse scene: 1 on every record); ``albedo_diffuse`` /
+    ``albedo_specular`` are
     the BSDF's diffuse and specular reflectance (0 where it has none); ``Ls_nee`` is the NEE radiance
     found *at* x_k divided by β_k (it belongs to x_k's outgoing radiance, never to ``Li``).
     ``next_*`` describe the vertex x_{k+1} that wo hit: ``next_query`` is True where it is a surface
     with a smooth lobe (False for misses, delta-only surfaces and paths stopped by Russian roulette),
     ``next_Le`` its emission as ``record_target`` counts it, divided by β_{k+1} (so Li = next_Le +
-    what came after), and position, shading normal, roughness and albedos as above. ``nee_*`` describe
+    what came after), and position, shading normal, roughness (0 at misses) and albedos as above. ``nee_*`` describe
     the light sample drawn at x_k: its direction, solid-angle pdf (0 where there was none, for delta
     lights, or in a pass without NEE), radiance Le·w_l (MIS-weighted as rendered) and f·cos there. ``sample_index``
     is the lane: pixel ``sample_index // spp`` in row-major order.

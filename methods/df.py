@@ -37,9 +37,11 @@ recommendation:
   only where records are kept at delta vertices, which this tracer never makes. The record of a path
   ended by Russian roulette keeps its MC value too (RR starts at depth 5 > the trained depths 0..3).
 * The NRC's training target divides by the exact mixture pdf (records have p > 0); the code adds 1e-5.
-* Roughness input: r = sqrt(alpha) of the BSDF's "alpha" attribute where it has one, 1 elsewhere
-  (diffuse; smooth lobes are never queried). ``principled`` BSDFs expose "roughness" differently; that
-  mapping is left out (none of the built-in scenes uses them).
+* Roughness input: r = sqrt(value) of the tracer's per-lane roughness (``Query.roughness``, on the
+  microfacet alpha scale), so r = sqrt(alpha) for microfacet lobes (Beckmann's alpha taken as if it
+  were GGX's), ``principled``'s own "roughness" (the tracer sends its square), 1 for diffuse BSDFs
+  without a glossy lobe and 0 for a value of 0 (delta-only lanes, which are never queried, and glossy
+  BSDFs that expose no roughness attribute). Without product inputs (every surface diffuse) r = 1.
 * Records are a uniform random subset (spec recommendation, ``training_subset: random``); ``prefix``
   reproduces the released code's first-N selection.
 * Non-finite losses or gradients skip the step and are counted (spec §12 safeguard).
@@ -248,13 +250,14 @@ class DistributionFactorization(Guide):
         return 0.5 + (p - centre) / extent
 
     def _aux(self, n, roughness):
-        """Normal angles and the roughness feature; r = sqrt(alpha_GGX) for microfacet lobes, 1
-        (diffuse) where the BSDF has no alpha or the tracer sent no roughness (spec §6)."""
+        """Normal angles and the roughness feature 1 - exp(-r), r = sqrt of the tracer's roughness (1 on
+        diffuse lanes, sqrt(alpha) on glossy ones, 0 stays 0). No roughness at all means the tracer
+        skipped product inputs because every surface is diffuse, so every lane is r = 1."""
         torch = self.torch
         if roughness is None:
             r = torch.ones_like(n[:, 0])
         else:
-            r = torch.where(roughness > 0, torch.sqrt(torch.clamp(roughness, min=0.0)), torch.ones_like(roughness))
+            r = torch.sqrt(torch.clamp(roughness, min=0.0))
         return self.core.aux_features(n, r)
 
     def _vec(self, x):

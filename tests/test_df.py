@@ -303,6 +303,68 @@ def test_end_training_frees_training_state_and_cache():
     assert np.all(np.isfinite(img)) and img.mean() > 0
 
 
+# ---- roughness input -------------------------------------------------------------------------------------------
+def feature(r):
+    """DF's roughness feature for roughness r (sqrt of the microfacet alpha; 1 diffuse, 0 smooth)."""
+    return 1.0 - np.exp(-np.asarray(r, np.float64))
+
+
+def test_roughness_feature_is_one_minus_exp_of_sqrt_alpha():
+    g = df.DistributionFactorization(**SMALL)
+    n = torch.nn.functional.normalize(torch.randn(4, 3), dim=1)
+    sent = torch.tensor([1.0, 0.2, 0.0, 0.16])        # diffuse, GGX alpha 0.2, smooth, principled roughness 0.4
+    got = g._aux(n, sent)[:, 2].numpy()
+    assert np.allclose(got, feature([1.0, math.sqrt(0.2), 0.0, 0.4]), rtol=1e-5, atol=1e-7)
+    assert got[2] == 0                                  # 0 stays 0: not remapped to diffuse
+    # no roughness at all (product inputs skipped on an all-diffuse scene): every lane is diffuse
+    assert np.allclose(g._aux(n, None)[:, 2].numpy(), feature(1.0), rtol=1e-6)
+
+
+class FeatureProbe(df.DistributionFactorization):
+    """DF that keeps each query's position and the roughness feature it computed for it."""
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
+        rough = None if query.roughness is None else query.roughness.torch()
+        self.seen = getattr(self, "seen", []) + [
+            (np.array(query.p).T.copy(), None if rough is None else rough.numpy().copy(),
+             self._aux(self._vec(query.n), rough)[:, 2].numpy().copy())]
+        return super().vertex(query, u2, wo_bsdf, wo_nee, active, pick)
+
+
+def test_roughness_feature_per_bsdf_kind_through_the_tracer():
+    """Diffuse surfaces get 1 - exp(-1), the GGX 0.2 conductor 1 - exp(-sqrt 0.2), principled 0.4
+    1 - exp(-0.4), in queries and in the training records (tests/roughness.py's scene)."""
+    import roughness
+    g = FeatureProbe(**SMALL)
+    t = Tracer(roughness.scene(), TracerConfig(russian_roulette=False), g)
+    assert t.effective()["product_inputs"] is True
+    rec = t.render_pass(2, 3, collect=True).records
+    p = np.concatenate([x[0] for x in g.seen])
+    got = np.concatenate([x[2] for x in g.seen])
+    alpha, hits = roughness.expected(p)
+    assert (np.delete(hits, roughness.MIRROR) > 20).all() and hits[roughness.MIRROR] == 0, hits
+    assert np.allclose(got, feature(np.sqrt(alpha)), rtol=1e-5, atol=1e-7)
+    assert np.isclose(got, feature(math.sqrt(0.2)), rtol=1e-5).any() and np.isclose(got, feature(1.0)).any()
+    r = rec.numpy()
+    own = g._aux(torch.as_tensor(r["n"]), torch.as_tensor(r["roughness"]))[:, 2].numpy()
+    assert np.allclose(own, feature(np.sqrt(roughness.expected(r["p"])[0])), rtol=1e-5, atol=1e-7)
+
+
+def test_without_roughness_inputs_every_lane_is_diffuse():
+    """On an all-diffuse scene the tracer sends no query roughness; DF's feature is the diffuse one
+    there and in its records, which still carry roughness (1 everywhere)."""
+    s, _ = scenes.load("cornell-box", 12, 12)
+    g = FeatureProbe(**SMALL)
+    t = Tracer(s, TracerConfig(russian_roulette=False), g)
+    assert t.effective()["product_inputs"] is False
+    r = t.render_pass(2, 3, collect=True).records.numpy()
+    assert g.seen and all(x[1] is None for x in g.seen)
+    assert np.allclose(np.concatenate([x[2] for x in g.seen]), feature(1.0), rtol=1e-6)
+    assert r["roughness"].size > 100 and np.all(r["roughness"] == 1.0)
+    own = g._aux(torch.as_tensor(r["n"]), torch.as_tensor(r["roughness"]))[:, 2].numpy()
+    assert np.allclose(own, feature(1.0), rtol=1e-6)
+
+
 # ---- end to end ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("nee,interpolation", [(True, "linear"), (False, "nearest")])
 def test_df_unbiased_on_cornell_box(nee, interpolation):

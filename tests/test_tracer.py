@@ -9,6 +9,7 @@ import pytest
 from harness import scenes
 from harness.tracer import Tracer, TracerConfig, native_render
 from guides import LobeGuide, PickingTorchLobeGuide, TorchLobeGuide
+import roughness
 from stats import assert_unbiased, pass_stats
 
 RES = 32
@@ -266,3 +267,42 @@ def test_optional_record_fields_chain_consistently():
     # records whose next vertex was not traced or missed have no query
     last = np.array([(s, b + 1) not in key for s, b in zip(r["sample_index"], r["bounce"])])
     assert (~r["next_query"][last]).any()
+
+
+# ---- roughness handed to guides with product inputs ------------------------------------------------------
+class RoughnessProbe(TorchLobeGuide):
+    """Keeps every query's position and roughness, and asks for the roughness record fields."""
+    product_inputs = "optional"
+    record_fields = frozenset({"p", "wo", "pdf", "Li", "roughness", "next_query", "next_p", "next_roughness"})
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
+        self.seen = getattr(self, "seen", []) + [(np.array(query.p).T.copy(), np.array(query.roughness).copy())]
+        return super().vertex(query, u2, wo_bsdf, wo_nee, active, pick)
+
+
+def test_roughness_per_bsdf_kind_in_queries_and_records():
+    """Query, record and next-vertex roughness follow the BSDF kind per lane (tests/roughness.py): a
+    diffuse BSDF is the roughest (1), not 0 as its missing "alpha" attribute reads; a glossy lobe gives
+    its alpha; a delta-only one 0."""
+    import drjit as dr
+    import mitsuba as mi
+    from harness.tracer import bsdf_roughness
+    guide = RoughnessProbe()
+    t = Tracer(roughness.scene(), TracerConfig(russian_roulette=False), guide)
+    assert t.effective()["product_inputs"] is True
+    r = t.render_pass(4, 7, collect=True).records.numpy()
+    expect, hits = roughness.expected(r["p"])
+    assert (np.delete(hits, roughness.MIRROR) > 50).all() and hits[roughness.MIRROR] == 0, hits
+    assert np.allclose(r["roughness"], expect, rtol=1e-5, atol=1e-7)
+    nxt = r["next_query"]
+    expect, hits = roughness.expected(r["next_p"][nxt])
+    assert (np.delete(hits, roughness.MIRROR) > 20).all(), hits
+    assert np.allclose(r["next_roughness"][nxt], expect, rtol=1e-5, atol=1e-7)
+    expect, hits = roughness.expected(np.concatenate([p for p, _ in guide.seen]))
+    assert (np.delete(hits, roughness.MIRROR) > 50).all() and hits[roughness.MIRROR] == 0, hits
+    assert np.allclose(np.concatenate([q for _, q in guide.seen]), expect, rtol=1e-5, atol=1e-7)
+    # the mirror, never queried, gets 0 from the helper itself, as does any inactive lane
+    si = roughness.sphere_tops(mi)
+    expect = np.array([value for _, value in roughness.SPHERES.values()])
+    assert np.allclose(np.array(bsdf_roughness(si.bsdf(), si, si.is_valid())), expect, rtol=1e-5, atol=1e-7)
+    assert np.all(np.array(bsdf_roughness(si.bsdf(), si, dr.zeros(mi.Bool, len(expect)))) == 0)
