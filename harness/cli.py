@@ -155,7 +155,8 @@ def _reference(args) -> int:
                                                   scene=scene, desc=desc, **kwargs)
     path = reference.reference_path(desc["name"], meta["width"], meta["height"], meta["max_depth"],
                                     args.out or reference.DEFAULT_DIR)
-    print(f"{status}: {path} ({meta['width']}x{meta['height']}, max_depth {meta['max_depth']}, {meta['spp']} spp)")
+    print(f"{status}: {path} ({meta['width']}x{meta['height']}, max_depth {meta['max_depth']}, {meta['spp']} spp, "
+          f"own error (floor) {float(meta.get(reference.FLOOR_KEY, 'nan')):.3g} relMSE)")
     return 0
 
 

@@ -18,6 +18,14 @@ Definitions follow the team spec ``shared/specs/metrics.md`` (sections 1-3, 5, 6
 * **Aggregation**: every metric is computed per run, then summarised over runs
   (mean, sample std, standard error, t-based 95 % half-width, median, min,
   max).  Across scenes, use the geometric mean of ratios of means.
+* **Paired ratios** (:func:`paired_log_ratio`): methods of one experiment share
+  their seeds, so per-seed ratios relMSE_a(s) / relMSE_b(s) are paired; they
+  are summarised on the log scale (geometric mean ratio, 95 % Student-t
+  interval of the mean log-ratio).
+* **Reference floor** (:func:`reference_floor`): a reference rendered as two
+  independent halves A, B (ref = (A + B) / 2) estimates its own relMSE as the
+  trimmed mean of ``((A - B) / 2)**2 / (ref**2 + eps)``; every method's relMSE
+  contains it.
 
 Images are used at native scale: no tone mapping or normalisation, because
 ``eps`` has units and relMSE is therefore scale dependent on purpose.
@@ -290,6 +298,62 @@ def aggregate(values) -> dict:
     }
 
 
+def paired_log_ratio(values, baselines) -> dict:
+    """Paired per-run ratios ``values[i] / baselines[i]`` (run i of both: the same seed), on the log scale.
+
+    With d_i = ln(values[i]) - ln(baselines[i]) over R pairs: ``log_mean`` = mean(d),
+    ``log_std`` = sample std (ddof=1), ``log_ci95`` = t_{0.975, R-1} · log_std / sqrt(R);
+    ``ratio`` = exp(log_mean) (the geometric mean of the ratios) and the 95 % interval of the
+    ratio is [``lo``, ``hi``] = exp(log_mean ∓ log_ci95). ``within_noise`` is True when that
+    interval contains 1 (the t-interval of the mean log-ratio contains 0), i.e. the two are not
+    distinguishable at 95 % with these runs. With R = 1 the spread, the interval and
+    ``within_noise`` are NaN / None: one pair says nothing about the noise. Raises MetricInputError
+    on empty or mismatched input and on non-positive or non-finite entries (drop those pairs
+    first, and say so).
+    """
+    d = _log_ratios(values, baselines, "paired_log_ratio")
+    n = int(d.size)
+    mean = float(np.sum(d) / n)
+    nan = float("nan")
+    if n >= 2:
+        std = float(np.sqrt(np.sum((d - mean) ** 2) / (n - 1)))
+        half = t975(n - 1) * std / math.sqrt(n)
+        lo, hi = math.exp(mean - half), math.exp(mean + half)
+        within = bool(mean - half <= 0.0 <= mean + half)
+    else:
+        std = half = lo = hi = nan
+        within = None
+    return {"R": n, "ratio": math.exp(mean), "lo": lo, "hi": hi, "log_mean": mean, "log_std": std,
+            "log_ci95": half, "within_noise": within}
+
+
+def reference_floor(half_a, half_b, eps: float = EPS, trim_fraction: float = TRIM_FRACTION) -> float:
+    """The reference's own relMSE, estimated from two independent half references A and B.
+
+    The reference is ref = (A + B) / 2 (equal spp in each half, independent seeds). Since
+    Var(ref) = Var(A - B) / 4 for independent halves, ``((A - B) / 2)**2`` is an unbiased
+    per-element estimate of E[(ref - truth)**2]; divided by ``ref**2 + eps`` and trimmed like
+    relMSE (per-channel elements, the largest ``trim_count(M)`` dropped), it estimates how much
+    the reference's noise adds to every method's relMSE: for an estimate y independent of the
+    reference, E[relMSE(y, ref)] ≈ relMSE(y, truth) + floor. A method whose relMSE is within a
+    small factor of the floor is measured against the reference's noise, not the truth.
+
+    Both halves must be finite (H, W, 3) arrays of one shape (MetricInputError otherwise).
+    """
+    if not eps > 0:
+        raise MetricInputError(f"eps must be > 0, got {eps}")
+    a = _as_image(half_a, "half reference A")
+    b = _as_image(half_b, "half reference B")
+    if a.shape != b.shape:
+        raise MetricInputError(f"shape mismatch: half reference A {a.shape} vs B {b.shape}")
+    n_bad = int(a.size + b.size - np.count_nonzero(np.isfinite(a)) - np.count_nonzero(np.isfinite(b)))
+    if n_bad:
+        raise MetricInputError(f"half references have {n_bad} non-finite element(s); refusing to score")
+    ref = 0.5 * (a + b)
+    half_diff = 0.5 * (a - b)
+    return trimmed_mean(half_diff * half_diff / (ref * ref + eps), trim_fraction)
+
+
 def geometric_mean_ratio(values, baselines) -> float:
     """Geometric mean over scenes of values[i] / baselines[i].
 
@@ -299,6 +363,11 @@ def geometric_mean_ratio(values, baselines) -> float:
     dominated by the hardest scene.  Raises MetricInputError on empty or
     mismatched input and on non-positive or non-finite entries.
     """
+    return float(np.exp(np.mean(_log_ratios(values, baselines, "geometric_mean_ratio"))))
+
+
+def _log_ratios(values, baselines, who: str) -> np.ndarray:
+    """ln(values) - ln(baselines) elementwise, float64; both must be equally long, finite and > 0."""
     v = np.asarray(values, dtype=np.float64).ravel()
     b = np.asarray(baselines, dtype=np.float64).ravel()
     if v.size == 0 or v.size != b.size:
@@ -307,5 +376,5 @@ def geometric_mean_ratio(values, baselines) -> float:
         )
     for name, a in (("values", v), ("baselines", b)):
         if not np.all(np.isfinite(a) & (a > 0)):
-            raise MetricInputError(f"geometric_mean_ratio: all {name} must be finite and > 0")
-    return float(np.exp(np.mean(np.log(v) - np.log(b))))
+            raise MetricInputError(f"{who}: all {name} must be finite and > 0")
+    return np.log(v) - np.log(b)
