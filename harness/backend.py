@@ -147,13 +147,38 @@ def provenance() -> dict:
     import drjit as dr
     info = {"variant": _state["variant"], "mitsuba": mi.__version__, "drjit": dr.__version__,
             "python": platform.python_version(), "machine": platform.machine(),
-            "cpu_count": os.cpu_count(), "device": "cpu"}
+            "cpu_count": os.cpu_count(), "device": f"cpu: {cpu_model()} x{os.cpu_count()}"}
     if _state["variant"].startswith("llvm"):
         info["libllvm"] = os.environ.get("DRJIT_LIBLLVM_PATH")
     else:
-        info["device"] = "cuda"
+        info["device"] = f"cuda: {gpu_model()}"
     info["git"] = git_revision()
     return info
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; the platform's processor string elsewhere): equal-time
+    numbers are costs of one machine, so a table names it."""
+    import platform
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return " ".join(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def gpu_model() -> str:
+    """The CUDA device's name, from torch when it is importable, else "GPU"."""
+    try:
+        import torch
+        if torch.cuda.is_available():
+            return torch.cuda.get_device_name(0)
+    except Exception:  # noqa: BLE001 - a name is decoration, never a reason to fail a run
+        pass
+    return "GPU"
 
 
 def git_revision() -> dict:

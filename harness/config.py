@@ -11,13 +11,16 @@ key (with the closest valid one), and nothing in the results folder is touched. 
                    ``{method: NAME, label: LABEL, config: {overrides}}``
 ``budget``         exactly one of ``{spp: N}`` or ``{seconds: S}``
 ``training_fraction``  share of the budget spent training (default 0.33 of spp, 0.30 of time)
-``runs``, ``base_seed``  seeds base_seed .. base_seed + runs - 1, one independent run each (``n_runs`` = runs)
+``runs``, ``base_seed``  seeds base_seed .. base_seed + runs - 1, one independent run each (``n_runs`` = runs);
+                   a method's own randomness is seeded from its run's seed by the runner, so a
+                   method config may not set ``seed``
 ``width``, ``height``, ``scale``  resolution (default: the scene's own, times ``scale``)
 ``spp_per_pass``   samples per pixel of one pass (a power of two avoids recompiles)
 ``tracer``         ``TracerConfig`` overrides (max_scattering_events, nee, russian_roulette, ...)
 ``method_defaults``  overrides given to every method whose Config has the key (e.g. the preset's
                    ``bsdf_fraction``); methods without it ignore it, recorded in the resolved config
-``metrics``        ``reference_spp``, ``checkpoints_spp``, ``checkpoints_seconds``, ``references``
+``metrics``        ``reference_spp``, ``checkpoints_spp``, ``checkpoints_seconds`` (time budgets: 10
+                   log-spaced times from budget/100 by default), ``references``
                    (optional ``{scene: path.exr}`` to use given references instead of rendering),
                    ``save_snapshots`` (also write the running image at each checkpoint as EXR)
 ``variant``        Mitsuba variant (default: automatic)
@@ -175,6 +178,9 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
         raise UserError(f"'scenes' in {where} must be a non-empty list of scene names or XML paths")
     scenes = [_scene_path(s, folder) for s in scenes]
     methods = _methods(cfg.get("methods"), where)
+    if "seed" in (cfg.get("method_defaults") or {}):
+        raise UserError(f"'seed' in method_defaults in {where}: a method's seed is derived from each run's seed "
+                        "(base_seed + run), set base_seed instead")
     refs = {k: os.path.join(folder, v) for k, v in (metrics.get("references") or {}).items()}
     exp = Experiment(
         name=str(cfg.get("name") or os.path.splitext(os.path.basename(path))[0]), scenes=scenes, methods=methods,
@@ -184,11 +190,19 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
         tracer=dict(cfg.get("tracer") or {}), method_defaults=dict(cfg.get("method_defaults") or {}),
         reference_spp=_positive_int(metrics.get("reference_spp", 4096), "metrics.reference_spp", where),
         checkpoints_spp=sorted(metrics.get("checkpoints_spp") or []),
-        checkpoints_seconds=sorted(metrics.get("checkpoints_seconds") or []),
+        checkpoints_seconds=sorted(metrics["checkpoints_seconds"] if metrics.get("checkpoints_seconds") is not None
+                                   else default_checkpoints_seconds(amount) if kind == "seconds" else []),
         references=refs, save_snapshots=bool(metrics.get("save_snapshots", False)), variant=cfg.get("variant"),
         source=os.path.abspath(path))
     _validate_components(exp, where)
     return exp
+
+
+def default_checkpoints_seconds(budget: float, n: int = 10) -> list[float]:
+    """``n`` log-spaced snapshot times from budget/100 to the budget, enough to draw relMSE against
+    seconds (3 significant digits, so the resolved config stays readable)."""
+    import numpy as np
+    return [float(f"{t:.3g}") for t in np.geomspace(budget / 100.0, budget, n)]
 
 
 def _scene_path(spec, folder):
@@ -214,6 +228,9 @@ def _methods(entries, where) -> list[MethodSpec]:
             _unknown(e, {"method", "label", "config"}, f"{where} methods")
             if "method" not in e:
                 raise UserError(f"a methods entry in {where} needs 'method': {e!r}")
+            if "seed" in (e.get("config") or {}):
+                raise UserError(f"'seed' in the config of method '{e['method']}' in {where}: a method's seed is "
+                                "derived from each run's seed (base_seed + run), set base_seed instead")
             out.append(MethodSpec(label=str(e.get("label", e["method"])), method=e["method"],
                                   config=dict(e.get("config") or {})))
         else:
@@ -261,4 +278,5 @@ def cell_key(exp: Experiment, scene_key: str, spec: MethodSpec, seed: int, metho
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
-RESULT_SCHEMA = 2  # 2: PPG box directional filter by default, guide-chosen image combinations
+RESULT_SCHEMA = 3  # 2: PPG box directional filter by default, guide-chosen image combinations;
+# 3: method seeds from the run seed, time budgets planned to end on the budget

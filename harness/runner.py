@@ -5,14 +5,22 @@ method's ``update`` called) until the training share of the budget is spent, the
 the method frozen. Every pass, training ones included, enters the final image with equal weight (the
 DF paper's convention), unless the guide weights its own groups of passes (``Guide.combine_images``:
 the runner keeps one sum per ``image_group`` that ``update`` names, the render passes last; PPG's
-``discard``/``inversevar``). With an spp budget the training share is ``round(fraction * passes)`` passes;
-with a time budget training stops at the first pass boundary after ``fraction * seconds`` and
-rendering stops at the first boundary after ``seconds`` (the reached spp is recorded). Methods that
-learn nothing (PT) render every pass.
+``discard``/``inversevar``). With an spp budget the training share is ``round(fraction * passes)``
+passes. With a time budget (:class:`TimeBudget`) a pass starts only when its cost, predicted from
+the phase's measured passes, fits before ``fraction * seconds`` (training) or ``seconds``
+(rendering), and passes shrink by powers of two down to 1 spp to fill what is left, so every method
+ends on the budget and on the training share instead of up to one pass (for DF, 11 s) past them;
+realised time, training share and every pass's spp and seconds are recorded. Methods that learn
+nothing (PT) render every pass.
+
+**Runs are independent**: every source of a method's randomness is seeded from the run's seed here
+(:func:`method_seed`: the ``seed`` field of the method's config, NumPy's, torch's and Python's
+global generators), never left at a default shared by all runs; the seed is stored with the cell.
 
 **Timing**: Dr.Jit is synchronised before every clock read. Kernel compilation is excluded the same
 way for every method: before the timed run, a throw-away instance of the method runs one training
-pass (if it trains) and one render pass at the cell's settings, which compiles (or loads from Dr.Jit's
+pass (if it trains) and one render pass at the cell's settings (and at 1 spp under a time budget,
+whose last passes may be that small), which compiles (or loads from Dr.Jit's
 disk cache) every kernel the run will use; then a fresh instance is timed. Time is split into tracing,
 guide inference (host guides; a guide fused into the Dr.Jit kernels is part of tracing), guide training
 and cache training (``cache_seconds`` reported by ``update``). Snapshot metrics are computed outside
@@ -24,6 +32,7 @@ at any moment resumes where it stopped. ``runs.csv`` and ``convergence.csv`` are
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -79,6 +88,90 @@ def pass_seed(run_seed: int, pass_index: int) -> int:
     return (run_seed * 1_000_003 + pass_index) % 0xFFFF0000
 
 
+def method_seed(run_seed: int) -> int:
+    """The seed of a method's own randomness in run ``run_seed`` (network initialisation, record
+    subsets, spatial jitter): a SplitMix64 hash, so neighbouring runs get unrelated generators and
+    never the pass seeds' arithmetic progression. 31 bits: every generator API accepts it."""
+    z = (int(run_seed) + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    return int((z ^ (z >> 31)) & 0x7FFFFFFF)
+
+
+def seeded_overrides(method: str, overrides: dict, seed: int) -> dict:
+    """``overrides`` with the method's ``seed`` field (if its Config has one) set to ``seed``. The one
+    place where a run's seed reaches a method: a method that takes a seed cannot be left at its
+    default in every run."""
+    import methods
+    fields = {f.name for f in dataclasses.fields(methods.get(method).Config)}
+    return {**overrides, "seed": seed} if "seed" in fields else dict(overrides)
+
+
+def seed_global_generators(seed: int) -> None:
+    """Seed the process-wide generators a method might use without declaring a seed (Python's
+    ``random``, NumPy's legacy global, torch's default CPU/CUDA generators) from the run's seed."""
+    import random
+    random.seed(seed)
+    np.random.seed(seed)
+    if "torch" in sys.modules:  # never import torch for a PT/PPG run
+        sys.modules["torch"].manual_seed(seed)
+
+
+class TimeBudget:
+    """Plans the passes of a time budget so that a cell ends on its budget, not up to a pass past it.
+
+    Two phases, training (until ``training_fraction * seconds``) and rendering (until ``seconds``).
+    A pass is started only if its predicted cost fits in what is left of the phase; it is shrunk by
+    powers of two (down to 1 spp) to fill the remainder. The prediction for a pass of ``s`` spp is a
+    least-squares fit ``a + b*s`` (a, b >= 0) over the phase's last passes, proportional to ``s``
+    while they all had one size. The first pass of a phase, with nothing measured yet, is a 1-spp
+    probe. When not even a 1-spp pass fits, one is still run if more than half of it fits (the cell
+    then ends at most half a 1-spp pass away from the target, on either side); otherwise the phase
+    ends. Costs are wall seconds of whole passes, guide updates included, so the same rule holds for
+    every method whatever its split between tracing and learning.
+    """
+    WINDOW = 4  # passes a prediction looks back at: a guide's cost drifts as it grows (PPG's trees)
+
+    def __init__(self, seconds: float, training_fraction: float, trains: bool, spp_per_pass: int):
+        self.seconds = float(seconds)
+        self.training_seconds = float(training_fraction) * self.seconds if trains else 0.0
+        self.sizes = [s for s in (2 ** k for k in range(int(spp_per_pass).bit_length())) if s <= spp_per_pass]
+        if self.sizes[-1] != spp_per_pass:
+            self.sizes.append(int(spp_per_pass))
+        self.costs = {True: [], False: []}  # training? -> [(spp, seconds)]
+
+    def predict(self, training: bool, spp: int) -> float | None:
+        seen = self.costs[training][-self.WINDOW:]
+        if not seen:
+            return None
+        s = np.array([c[0] for c in seen], dtype=float)
+        t = np.array([c[1] for c in seen], dtype=float)
+        if len(set(s)) < 2:
+            return float(t.mean() / s.mean() * spp)
+        b, a = np.polyfit(s, t, 1)
+        if b < 0:  # noise: fall back to the mean rate
+            return float(t.sum() / s.sum() * spp)
+        if a < 0:
+            b, a = float((s * t).sum() / (s * s).sum()), 0.0  # least squares through the origin
+        return float(a + b * spp)
+
+    def next_pass(self, elapsed: float, training: bool) -> int | None:
+        """spp of the next pass of the phase (``training`` or rendering), or None: the phase is over."""
+        end = self.training_seconds if training else self.seconds
+        left = end - elapsed
+        if left <= 0:
+            return None
+        if not self.costs[training]:
+            return 1  # probe
+        for spp in reversed(self.sizes):
+            if self.predict(training, spp) <= left:
+                return spp
+        return 1 if self.predict(training, 1) < 2 * left else None
+
+    def record(self, training: bool, spp: int, seconds: float) -> None:
+        self.costs[training].append((int(spp), float(seconds)))
+
+
 class Clock:
     """Wall clock that only runs inside ``with clock:`` blocks, Dr.Jit synchronised at both ends."""
 
@@ -103,54 +196,70 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     """Train and render one (scene, method, seed) under the experiment's budget.
 
     Returns (row of numbers for the runs table, convergence rows, final image)."""
-    import methods
     from harness import metrics
-    from harness.tracer import Tracer, TracerConfig
+    from harness.tracer import TracerConfig
     tracer_cfg = TracerConfig.from_dict(exp.tracer)
     overrides = config_mod.method_overrides(spec, exp.method_defaults)
     spp_pass = exp.spp_per_pass
+    timed_budget = exp.budget_kind == "seconds"
 
     # ---- warm-up: compile every kernel of the run, identically for every method ---------------------
-    warm = Tracer(scene, tracer_cfg, methods.create(spec.method, overrides))
+    # A time budget shrinks passes down to 1 spp; below 4 spp the film block is not coalesced, which is
+    # another kernel, so that size is compiled here too.
+    warm_sizes = [spp_pass] + ([1] if timed_budget and spp_pass >= 4 else [])
+    _, warm = _new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(WARMUP_SEED))
+    for i, size in enumerate(warm_sizes):
+        if warm.guide.needs_training:
+            res = warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True, moments=warm.guide.image_moments)
+            warm.guide.observe_pass(res.image, res.spp)
+            warm.guide.update(res.records)
     if warm.guide.needs_training:
-        res = warm.render_pass(spp_pass, WARMUP_SEED, collect=True, moments=warm.guide.image_moments)
-        warm.guide.observe_pass(res.image, res.spp)
-        warm.guide.update(res.records)
         warm.guide.end_training()
-    warm.render_pass(spp_pass, WARMUP_SEED + 1, moments=warm.guide.image_moments)
+    for i, size in enumerate(warm_sizes):
+        warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
     del warm
 
-    tracer = Tracer(scene, tracer_cfg, methods.create(spec.method, overrides))
+    mseed, tracer = _new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(seed))
     guide = tracer.guide
     trains = guide.needs_training
     _reset_peak_rss()
     clock = Clock()
     t = {"inference": 0.0, "training": 0.0, "cache": 0.0, "training_phase": 0.0}
-    total, spp, n_pass, n_train, n_bad, dropped = None, 0, 0, 0, 0, {}
+    total, spp, train_spp, n_pass, n_train, n_bad, dropped = None, 0, 0, 0, 0, 0, {}
     conv, pending_spp, pending_sec = [], list(exp.checkpoints_spp), list(exp.checkpoints_seconds)
     groups = {}  # image_group key -> ImageGroup: the passes a guide may weight (combine_images)
-    if exp.budget_kind == "spp":
+    pass_log = []  # [training?, spp, seconds] of every pass: how the budget was spent
+    if timed_budget:
+        plan = TimeBudget(exp.budget, exp.training_fraction, trains, spp_pass)
+    else:
         n_passes = int(exp.budget) // spp_pass
         n_train_passes = int(round(exp.training_fraction * n_passes)) if trains else 0
     still_training = trains
     while True:
-        if exp.budget_kind == "spp":
+        # ---- what the next pass is: training or rendering, and its spp --------------------------------
+        if timed_budget:
+            pass_spp = plan.next_pass(clock.elapsed, True) if still_training else None
+            training = pass_spp is not None
+        else:
             if n_pass >= n_passes:
                 break
-            training = n_pass < n_train_passes
-        else:
-            if clock.elapsed >= exp.budget:
-                break
-            training = trains and clock.elapsed < exp.training_fraction * exp.budget
+            training, pass_spp = n_pass < n_train_passes, spp_pass
         if still_training and not training:  # freeze once, timed as training
             with clock:
                 t_up = time.perf_counter()
                 guide.end_training()
-                t["training"] += time.perf_counter() - t_up
+                dt = time.perf_counter() - t_up
+            t["training"] += dt
+            t["training_phase"] += dt
             still_training = False
+        if timed_budget and not training:
+            pass_spp = plan.next_pass(clock.elapsed, False)
+            if pass_spp is None:
+                break
+        # ---- the pass ------------------------------------------------------------------------------------
         with clock:
             start = clock.elapsed
-            res = tracer.render_pass(spp_pass, pass_seed(seed, n_pass), collect=training, moments=guide.image_moments)
+            res = tracer.render_pass(pass_spp, pass_seed(seed, n_pass), collect=training, moments=guide.image_moments)
             t["inference"] += res.stats.get("guide_seconds", 0.0)
             stats = {}
             if training:
@@ -162,14 +271,19 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
                 t["training"] += dt - float(stats.get("cache_seconds", 0.0))
                 for k, v in (res.records.counts if res.records else {}).items():
                     dropped[k] = dropped.get(k, 0) + int(v)
+        pass_seconds = clock.elapsed - start
+        pass_log.append([int(training), int(res.spp), round(pass_seconds, 6)])
+        if timed_budget:
+            plan.record(training, res.spp, pass_seconds)
         if training:
             n_train += 1
-            t["training_phase"] += clock.elapsed - start
-        image = res.image.astype(np.float64) * spp_pass
+            train_spp += res.spp
+            t["training_phase"] += pass_seconds
+        image = res.image.astype(np.float64) * res.spp
         total = image if total is None else total + image
-        _add_to_group(groups, stats.get("image_group", "training") if training else "render", image, spp_pass,
+        _add_to_group(groups, stats.get("image_group", "training") if training else "render", image, res.spp,
                       res.moments)
-        spp += spp_pass
+        spp += res.spp
         n_pass += 1
         n_bad += res.stats["n_nonfinite"]
         if progress is not None:
@@ -194,15 +308,32 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
                      "mape": m["mape"], "status": m["status"]})
     tracing = clock.elapsed - t["inference"] - t["training"] - t["cache"]
     row = {**m, "spp": spp, "passes": n_pass, "training_passes": n_train,
-           "training_share_realised": (n_train / n_pass) if n_pass else 0.0,
+           "training_share_realised": (train_spp / spp) if spp else 0.0,
+           "training_share_time": (t["training_phase"] / clock.elapsed) if clock.elapsed else 0.0,
+           "budget_error": (clock.elapsed / exp.budget - 1.0) if timed_budget else float("nan"),
            "seconds": clock.elapsed, "seconds_tracing": tracing, "seconds_inference": t["inference"],
            "seconds_training": t["training"], "seconds_cache": t["cache"],
            "seconds_training_phase": t["training_phase"], "peak_rss_mb": _peak_rss_mb(),
-           "n_nonfinite_samples": n_bad, "records_dropped": json.dumps(dropped),
+           "n_nonfinite_samples": n_bad, "records_dropped": json.dumps(dropped), "method_seed": mseed,
+           "pass_log": json.dumps(pass_log),
            "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(groups.values(),
                                                                           image_weights(guide, groups, spp))]),
            "effective": json.dumps(tracer.effective(), sort_keys=True), "method_config": json.dumps(overrides, sort_keys=True)}
     return row, conv, final
+
+
+def _new_tracer(scene, tracer_cfg, method: str, overrides: dict, seed: int):
+    """(seed, tracer with a fresh instance of ``method``), every source of the method's randomness
+    seeded from ``seed`` first: its config's ``seed`` field and the process-wide generators."""
+    import methods
+    from harness.tracer import Tracer
+    had_torch = "torch" in sys.modules
+    seed_global_generators(seed)
+    guide = methods.create(method, seeded_overrides(method, overrides, seed))
+    if not had_torch and "torch" in sys.modules:  # the method imported torch itself: seed it, build again
+        seed_global_generators(seed)
+        guide = methods.create(method, seeded_overrides(method, overrides, seed))
+    return seed, Tracer(scene, tracer_cfg, guide)
 
 
 def _add_to_group(groups: dict, key, image, spp: int, moments) -> None:
@@ -309,7 +440,8 @@ def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
         inner.close()
         row.update(experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
                    seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
-                   ref_spp=ref_meta.get("spp"), cell=key, commit=prov["git"]["commit"], dirty=prov["git"]["dirty"],
+                   ref_spp=ref_meta.get("spp"), ref_floor=ref_meta.get("floor_relmse", float("nan")),
+                   cell=key, commit=prov["git"]["commit"], dirty=prov["git"]["dirty"],
                    variant=prov["variant"], device=prov["device"], mitsuba=prov["mitsuba"], drjit=prov["drjit"],
                    python=prov["python"], date=time.strftime("%Y-%m-%dT%H:%M:%S"))
         write_exr(os.path.join(out, "images", f"{desc['name']}_{m.label}_seed{seed}.exr"), image,

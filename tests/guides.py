@@ -173,3 +173,31 @@ class NoopTrainingGuide(Guide):
     def update(self, records):
         self.updates += 1
         return {"cache_seconds": 0.0}
+
+
+@dataclass(frozen=True)
+class SlowConfig(LobeConfig):
+    seconds_per_query: float = 0.0    # host-side sleep per vertex query, in every pass
+    seconds_per_train_spp: float = 0.0  # sleep in update per spp of the training pass
+
+
+class SlowGuide(LobeGuide):
+    """A host guide whose passes take a known, controlled time: ``seconds_per_query`` per vertex query
+    (so a pass costs about that times its queries, which grow with its spp) and, when training,
+    ``seconds_per_train_spp`` per spp of the pass in ``update``. For the time-budget tests."""
+    Config = SlowConfig
+    name = "test-slow"
+    host = True
+    record_fields = frozenset({"Li"})
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
+        import time
+        g = super().vertex(query, u2, wo_bsdf, wo_nee, active)
+        dr.eval(g.alpha, g.wo, g.pdf_wo, g.pdf_bsdf, g.pdf_nee)
+        time.sleep(self.config.seconds_per_query * dr.width(u2))
+        return g
+
+    def update(self, records):
+        import time
+        time.sleep(self.config.seconds_per_train_spp * records.spp)
+        return {}

@@ -120,9 +120,9 @@ def test_learning_guide_updates_only_during_training_and_time_budget(tmp_path):
     scene, _ = scenes.load("cornell-box", 16, 16)
     spec = config.MethodSpec(label="lobe", method="guides:LearnedLobeGuide", config={"alpha": 0.5})
     row, conv, image = runner.run_cell(exp, scene, _ref(scene), spec, seed=1)
-    assert row["seconds"] >= 1.5 and row["spp"] == row["passes"] * 4
+    assert abs(row["seconds"] - 1.5) < 0.1 and row["spp"] == sum(s for _, s, _ in json.loads(row["pass_log"]))
     assert 0 < row["training_passes"] < row["passes"]
-    assert row["seconds_training_phase"] >= 0.3 * 1.5 - 1e-9
+    assert abs(row["training_share_time"] - 0.3) < 0.1  # exactness: tests/test_runs.py
     assert np.all(np.isfinite(image)) and conv[0]["seconds"] >= 0.5
 
 

@@ -1,0 +1,189 @@
+"""Honest cells: independent runs (a method's randomness comes from its run's seed), exact time
+budgets (realised time and training share on target), lost samples counted in the row."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from harness import config, runner, scenes
+from harness.backend import UserError
+
+BASE = """name: t
+scenes: [cornell-box]
+methods: [pt]
+budget: {spp: 16}
+spp_per_pass: 4
+runs: 1
+width: 16
+height: 16
+metrics: {reference_spp: 64}
+"""
+
+
+def _exp(tmp_path, text):
+    p = tmp_path / "c.yaml"
+    p.write_text(text)
+    return config.load(str(p))
+
+
+@pytest.fixture(scope="module")
+def box():
+    from harness import backend
+    backend.init(None)
+    from harness.reference import render_native
+    scene, _ = scenes.load("cornell-box", 16, 16)
+    return scene, render_native(scene, 7, 64, progress=False)
+
+
+# ---- 1. independent runs ----------------------------------------------------------------------------
+def test_method_seed_is_a_hash_of_the_run_seed():
+    seeds = [runner.method_seed(s) for s in range(100)]
+    assert len(set(seeds)) == 100 and all(0 <= s < 2 ** 31 for s in seeds)
+    assert runner.method_seed(7) == runner.method_seed(7)
+    assert runner.method_seed(runner.WARMUP_SEED) not in seeds
+
+
+def test_two_seeds_give_different_df_weights_and_ppg_jitter(box):
+    scene, _ = box
+    from harness.tracer import TracerConfig
+    cfg = TracerConfig()
+
+    def df_weights(seed):
+        _, tracer = runner._new_tracer(scene, cfg, "df-l", {}, runner.method_seed(seed))
+        return np.concatenate([p.detach().numpy().ravel() for p in tracer.guide.trainer.net.parameters()])
+
+    a, b, a2 = df_weights(0), df_weights(1), df_weights(0)
+    assert a.shape == b.shape and not np.allclose(a, b) and np.array_equal(a, a2)
+
+    def ppg_jitter(seed):
+        s, tracer = runner._new_tracer(scene, cfg, "ppg", {}, runner.method_seed(seed))
+        assert tracer.guide.config.seed == s
+        return tracer.guide._rng.random(8)
+
+    assert not np.allclose(ppg_jitter(0), ppg_jitter(1)) and np.array_equal(ppg_jitter(2), ppg_jitter(2))
+
+
+def test_same_seed_reproduces_a_cell_and_the_seed_is_stored(tmp_path, box):
+    scene, ref = box
+    exp = _exp(tmp_path, BASE.replace("budget: {spp: 16}", "budget: {spp: 32}"))
+    spec = config.MethodSpec("ppg", "ppg", {})
+    row0, _, img0 = runner.run_cell(exp, scene, ref, spec, seed=5)
+    row1, _, img1 = runner.run_cell(exp, scene, ref, spec, seed=5)
+    row2, _, img2 = runner.run_cell(exp, scene, ref, spec, seed=6)
+    # the film's atomic adds are not order-deterministic: equal to float tolerance, not bitwise
+    assert np.allclose(img0, img1, rtol=1e-5, atol=1e-7)
+    assert not np.allclose(img0, img2, rtol=1e-3, atol=1e-5)
+    assert row0["method_seed"] == row1["method_seed"] == runner.method_seed(5) != row2["method_seed"]
+    assert json.loads(row0["method_config"]) == {}  # the user's overrides, the seed beside them
+
+
+def test_cell_key_changes_with_the_seed(tmp_path):
+    exp = _exp(tmp_path, BASE)
+    spec = exp.methods[0]
+    keys = {config.cell_key(exp, "k", spec, s, {}) for s in (0, 1, 2)}
+    assert len(keys) == 3
+
+
+@pytest.mark.parametrize("where", ["methods: [{method: ppg, config: {seed: 3}}]\n", "method_defaults: {seed: 3}\n"])
+def test_a_config_may_not_fix_a_methods_seed(tmp_path, where):
+    with pytest.raises(UserError, match="seed"):
+        _exp(tmp_path, BASE + where)
+
+
+# ---- 2. exact time budgets ---------------------------------------------------------------------------
+def _simulate(plan, train_cost, render_cost, trains=True):
+    """Run the planner against passes of known cost (seconds as a function of spp)."""
+    elapsed, log = 0.0, []
+    training = trains
+    while True:
+        spp = plan.next_pass(elapsed, True) if training else None
+        if spp is None:
+            training = False
+            spp = plan.next_pass(elapsed, False)
+            if spp is None:
+                return elapsed, log
+        dt = (train_cost if training else render_cost)(spp)
+        plan.record(training, spp, dt)
+        elapsed += dt
+        log.append((training, spp, dt))
+
+
+@pytest.mark.parametrize("train,render", [
+    (lambda s: 0.7 * s, lambda s: 0.1 * s),           # a neural method: 11 s per 16-spp training pass
+    (lambda s: 0.05 + 0.02 * s, lambda s: 0.01 + 0.004 * s),  # PT-like, with a fixed cost per pass
+    (lambda s: 3.0 + 0.1 * s, lambda s: 1.0 + 0.05 * s),      # fixed cost dominating
+])
+def test_time_budget_plan_ends_on_the_budget(train, render):
+    budget, fraction = 60.0, 0.3
+    plan = runner.TimeBudget(budget, fraction, trains=True, spp_per_pass=16)
+    elapsed, log = _simulate(plan, train, render)
+    one_spp = max(render(1), train(1))
+    assert abs(elapsed - budget) <= max(0.02 * budget, 0.5 * render(1) + 1e-9), (elapsed, log)
+    share = sum(dt for t, _, dt in log if t) / elapsed
+    assert abs(share - fraction) <= max(0.05, 0.5 * one_spp / budget), (share, log)
+    assert {s for _, s, _ in log} <= {1, 2, 4, 8, 16}
+    # the old rule (start whenever elapsed < target) overshoots by up to a whole pass: 11 s here
+    assert max(s for _, s, _ in log) == 16
+
+
+def test_time_budget_without_training_and_with_odd_pass_size():
+    plan = runner.TimeBudget(10.0, 0.3, trains=False, spp_per_pass=12)
+    assert plan.sizes == [1, 2, 4, 8, 12]
+    elapsed, log = _simulate(plan, None, lambda s: 0.05 * s, trains=False)
+    assert abs(elapsed - 10.0) <= 0.2 and not any(t for t, _, _ in log)
+
+
+@pytest.mark.parametrize("query_s,train_s,budget", [(0.0, 0.0, 1.5), (2e-5, 0.02, 3.0)], ids=["fast", "slow"])
+def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s, train_s, budget):
+    scene, ref = box
+    exp = _exp(tmp_path, BASE.replace("budget: {spp: 16}", f"budget: {{seconds: {budget}}}")
+               .replace("spp_per_pass: 4", "spp_per_pass: 16"))
+    spec = config.MethodSpec("slow", "guides:SlowGuide", {"seconds_per_query": query_s, "seconds_per_train_spp": train_s})
+    row, conv, image = runner.run_cell(exp, scene, ref, spec, seed=2)
+    log = json.loads(row["pass_log"])
+    one_spp = max([dt for t, s, dt in log if s == 1] or [0.0])
+    # the criterion of the planner tests above, plus 50 ms for a scheduler hiccup on a shared 2-core VM
+    assert abs(row["seconds"] - budget) <= max(0.02 * budget, one_spp) + 0.05, (row["seconds"], log)
+    assert abs(row["training_share_time"] - 0.3) <= 0.05, (row["training_share_time"], log)
+    assert row["budget_error"] == pytest.approx(row["seconds"] / budget - 1)
+    assert sum(s for _, s, _ in log) == row["spp"] and row["training_passes"] == sum(t for t, _, _ in log)
+    assert log[0][:2] == [1, 1]  # the training phase starts with a 1-spp probe
+    assert np.all(np.isfinite(image))
+    # default snapshots: about 10 log-spaced times, enough for a curve against seconds
+    assert len(exp.checkpoints_seconds) == 10 and len(conv) >= 6
+
+
+# ---- 3. lost samples are counted -------------------------------------------------------------------------
+def test_nan_injecting_guide_loses_a_known_share_of_samples(tmp_path, box):
+    scene, ref = box
+    exp = _exp(tmp_path, BASE)
+    n = 8  # every 8th lane gets a NaN guide pdf at every guided vertex
+    spec = config.MethodSpec("nan", "guides:LobeGuide", {"nan_every": n})
+    row, _, image = runner.run_cell(exp, scene, ref, spec, seed=1)
+    samples = 16 * 16 * 16
+    # at least the first vertex of (nearly) every bad lane counts; at most one count per bounce
+    assert 0.9 * samples / n <= row["n_nonfinite_samples"] <= 6 * samples / n
+    assert np.all(np.isfinite(image)) and row["status"] == "ok"
+
+
+def test_lost_samples_reach_the_table_and_the_ranking(tmp_path):
+    """End to end: a guide that poisons every 8th lane's pdf loses samples; the sweep's table and
+    ranking mark its column and give the count, PT's stays unmarked."""
+    from harness import report
+    exp = _exp(tmp_path, BASE.replace("methods: [pt]", "methods: [pt, {method: 'guides:LobeGuide', label: nan, "
+                                      "config: {nan_every: 8}}]").replace("runs: 1", "runs: 2"))
+    out = runner.run_experiment(exp, str(tmp_path / "res"), quiet=True)
+    import pandas as pd
+    runs = pd.read_csv(f"{out}/runs.csv")
+    lost = int(runs[runs.method == "nan"].n_nonfinite_samples.sum())
+    assert lost > 0 and int(runs[runs.method == "pt"].n_nonfinite_samples.sum()) == 0
+    paths = report.write_report(out)
+    table = open(paths["table_md"]).read()
+    row = next(line for line in table.splitlines() if line.startswith("| cornell-box"))
+    pt_cell, nan_cell = row.split("|")[2:4]
+    assert "‡" in nan_cell and "‡" not in pt_cell
+    assert f"cornell-box/nan: {lost} non-finite samples zeroed by the tracer" in table
+    assert f"{lost} non-finite samples" in open(paths["ranking"]).read()
+    assert "‡" in open(paths["table_tex"]).read() or "ddagger" in open(paths["table_tex"]).read()
