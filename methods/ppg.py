@@ -17,6 +17,9 @@ Options (:class:`PPGConfig`):
   rounds of a separable clamp-to-edge box sum with VAR's half-width rule, + 1e-3, 0.5 before the first
   estimate. The pixel estimate uses the accumulated image of all training passes so far (the GPU
   port's choice; the VAR code uses the last iteration only) and is refreshed after every iteration.
+* vapg ablations (defaults = the spec): ``estimate_floor`` (1e-3), ``estimate_filter`` (``box`` | ``none``),
+  ``estimate_frames`` (``all`` | ``last``: the VAR code's last iteration), ``estimate_image`` (an EXR as
+  I_px, an oracle), ``sqrt_build`` and ``mis_compensation`` (on); see :class:`VAPG` for what they showed.
 * ``spatial_filter``: ``stochastic`` (default; jitter within the record's leaf box), ``box`` (every
   overlapped leaf gets w·Vol(B∩L)/Vol(B); the part outside the cube is lost) or ``nearest``.
 * ``directional_filter``: ``box`` (default; a square of the receiving building leaf's size, the part
@@ -54,8 +57,10 @@ Deviations from the spec, and why:
 * ``discard``/``inversevar`` combine the harness's groups: with an spp budget the final group is the
   render share of the budget, not PPG's extended final iteration.
 * NEE interaction, the PPG code's ``kickstart`` (``nee_mode: kickstart``, spec §9): NEE is on for a pass
-  while the spp at its iteration's start is below ``kickstart_spp`` (128), off afterwards and in the
-  render passes (a guide may switch the tracer's NEE per pass, :meth:`Guide.pass_nee`); while it is on,
+  while the training spp rendered before its iteration started is below ``kickstart_spp`` (128), off
+  afterwards (a guide may switch the tracer's NEE per pass, :meth:`Guide.pass_nee`). The render passes
+  count as one more iteration that starts at the total training spp: NEE is off in them once training
+  rendered at least ``kickstart_spp`` spp, and stays on after a shorter training; while it is on,
   every record has weight 0.5 and each light sample adds a record (ω_l, L̂ = Le·w_l, p = p_l, weight
   0.5). Deviation: the light-sample records skip the β·p anti-firefly test (their throughput is not
   recorded) and never train the learned α. Radiance target only.
@@ -601,7 +606,7 @@ def pixel_filter_half_width(image: np.ndarray) -> int:
     return max(1, min(int(3 * b), min(image.shape[:2]) - 1))
 
 
-def pixel_estimate(image: np.ndarray) -> np.ndarray:
+def pixel_estimate(image: np.ndarray, floor: float = 1e-3) -> np.ndarray:
     """VAR's smoothed pixel estimate I_px of an (H, W, 3) mean image: three rounds of a separable box
     sum of half-width W = max(1, min(int(3b), min(H, W) - 1)), b = 1/(sqrt(1 - f_black) + 1e-3)
     (f_black: share of pixels with all channels exactly 0), normalised by (2W+1)^-6, plus 1e-3."""
@@ -610,7 +615,7 @@ def pixel_estimate(image: np.ndarray) -> np.ndarray:
     out = image
     for _ in range(3):
         out = box_sum(box_sum(out, w, 0), w, 1)   # columns, then rows
-    return out * float(2 * w + 1) ** -6 + 1e-3
+    return out * float(2 * w + 1) ** -6 + floor
 
 
 # Rec. 709 luminance of linear RGB (Mitsuba's mi.luminance)
@@ -758,8 +763,15 @@ class PPGConfig(GuideConfig):
     directional_filter: str = "box"     # box (square of the receiving leaf's size) | nearest
     combination: str = "all"            # all (harness equal weight) | discard | inversevar | inversevar_code
     nee_mode: str = "tracer"            # tracer (its nee/record_target hold) | kickstart (PPG code, spec §9)
-    kickstart_spp: int = 128            # kickstart: NEE while the spp at the iteration's start is below this
+    kickstart_spp: int = 128            # kickstart: NEE while the training spp at the iteration's start is below this
     seed: int = 0                       # seeds the spatial-filter jitter
+    # vapg ablations (spec §12; defaults = the spec's behaviour)
+    estimate_floor: float = 1e-3        # full: offset added to the smoothed pixel estimate I_px
+    estimate_filter: str = "box"        # full: box (VAR's 3-round box sum) | none (the raw training image)
+    estimate_frames: str = "all"        # full: all training passes so far (GPU port) | last iteration (VAR code)
+    estimate_image: str = ""            # full: an EXR used as I_px instead (oracle ablation; "" = learned)
+    sqrt_build: bool = True             # simple/full: sqrt(s·4^-d) leaf transform at build (spec §12.2)
+    mis_compensation: bool = True       # simple/full: the factor m = p_g/p in the target (spec §12.1)
 
     def __post_init__(self):
         if not self.spatial_threshold > 0:
@@ -779,6 +791,10 @@ class PPGConfig(GuideConfig):
             _choice(key, getattr(self, key), allowed)
         if self.nee_mode == "kickstart" and self.distribution != "radiance":
             raise ConfigError("nee_mode 'kickstart' is PPG's radiance-target mode; use distribution 'radiance'")
+        _choice("estimate_filter", self.estimate_filter, ("box", "none"))
+        _choice("estimate_frames", self.estimate_frames, ("all", "last"))
+        if not self.estimate_floor >= 0:
+            raise ConfigError(f"estimate_floor must be >= 0, got {self.estimate_floor}")
         if not self.kickstart_spp >= 0:
             raise ConfigError(f"kickstart_spp must be >= 0, got {self.kickstart_spp}")
 
@@ -806,7 +822,7 @@ class PPG(Guide):
             fields |= NEE_SAMPLE_FIELDS | {"sample_index"}
         self.record_fields = frozenset(fields)
         self._spp_total = 0                     # spp rendered so far (training passes)
-        self._iteration_start_spp = 0           # ... when the current iteration started (kickstart)
+        self._iteration_start_spp = 0           # training spp when the current iteration started (kickstart)
         self._pass_nee = None                   # what pass_nee() answered for the pass being rendered
         self.image_moments = c.combination.startswith("inversevar")
         self.stree = None
@@ -851,8 +867,12 @@ class PPG(Guide):
         self._image_spp += spp
 
     def pass_nee(self):
-        """kickstart (spec §9): NEE on while the spp at the start of the iteration is below
-        ``kickstart_spp``, off afterwards (also for the render passes, as the PPG code)."""
+        """kickstart: NEE on while the training spp rendered before the current iteration started is
+        below ``kickstart_spp``, off afterwards; None (the tracer's setting) in the other modes.
+
+        Render passes see the value ``end_training`` left: the render phase is the final iteration,
+        starting at the total training spp, so NEE stays on in the render passes exactly when
+        training rendered fewer than ``kickstart_spp`` spp."""
         self._pass_nee = None
         if self.config.nee_mode == "kickstart":
             self._pass_nee = self._iteration_start_spp < self.config.kickstart_spp
@@ -953,6 +973,8 @@ class PPG(Guide):
             return radiance.mean(axis=1)
         # MIS compensation m = p_g/p, skipped before the first build and in guide holes
         m = np.where(self.built & (r["pdf_guide"] > 0), r["pdf_guide"] / pdf, 1.0)
+        if not self.config.mis_compensation:
+            m = 1.0
         if self.config.distribution == "simple":
             return (np.mean(fcos * radiance, axis=1) * m) ** 2
         return (relative * m) ** 2
@@ -960,7 +982,9 @@ class PPG(Guide):
     def end_training(self) -> dict:
         if self.passes_in_iteration and self.passes_in_iteration >= self.passes_last_built:
             self._finish_iteration(start_next=False)
-        self._iteration_start_spp = self._spp_total   # the render phase is the final iteration
+        # The render phase is the final iteration: it starts at the total training spp, which decides
+        # pass_nee for every render pass (NEE on only if training stayed below kickstart_spp).
+        self._iteration_start_spp = self._spp_total
         if not self.built and not self.fallback:
             warnings.warn(f"{self.name}: no training record carried energy; guiding falls back to BSDF sampling",
                           RuntimeWarning, stacklevel=2)
@@ -971,7 +995,7 @@ class PPG(Guide):
 
         import mitsuba as mi
         t0 = time.perf_counter()
-        self.building.build(sqrt_leaves=self.config.distribution != "radiance")
+        self.building.build(sqrt_leaves=self.config.distribution != "radiance" and self.config.sqrt_build)
         self.sampling = self.building
         # an iteration without energy (no records, black scene) leaves BSDF sampling in force
         energy = float(self.sampling.total.sum())
@@ -981,8 +1005,16 @@ class PPG(Guide):
         self.iteration += 1
         self.passes_in_iteration = 0
         self._iteration_start_spp = self._spp_total
-        if self._image_spp:
-            self._estimate = pixel_estimate(self._image_sum / self._image_spp).reshape(-1, 3)
+        if self.config.estimate_image:
+            from harness.images import read_exr
+            self._estimate = np.asarray(read_exr(self.config.estimate_image)[0], np.float64)[..., :3].reshape(-1, 3) \
+                + self.config.estimate_floor
+        elif self._image_spp:
+            mean = self._image_sum / self._image_spp
+            self._estimate = (pixel_estimate(mean, self.config.estimate_floor) if self.config.estimate_filter == "box"
+                              else mean + self.config.estimate_floor).reshape(-1, 3)
+            if self.config.estimate_frames == "last":
+                self._image_sum, self._image_spp = None, 0
         if start_next:
             threshold = stree_threshold(self.config.spatial_threshold, self.iteration, self._spp)
             source, scale = self.stree.refine(self.sampling.weight, threshold)
@@ -1080,6 +1112,33 @@ class VAPGConfig(PPGConfig):
 
 
 class VAPG(PPG):
-    """Variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment."""
+    """Variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment.
+
+    **At the budgets of this machine vapg loses to PT, and that is the method, not a bug** (measured
+    Dec 2026 in the DF paper protocol: no NEE/RR, alpha = 0.3, 6 events, 256 spp, 4 spp per pass,
+    door, seeds 0-2; relMSE mean ± std):
+
+    * 192x108: PT 1.03 ± 0.05, PPG 0.98 ± 0.13, vapg 2.19 ± 0.67; at 1024 spp PT 0.27 ± 0.01,
+      PPG 0.23 ± 0.02, vapg 0.52 ± 0.06. More spp barely helps; more pixels (more training paths at
+      equal spp) does: PPG/PT and vapg/PT are 2.1 and 4.5 at 96x54, 0.94 and 2.1 at 192x108, 0.51
+      and 1.11 at 384x216 (2 seeds), roughly halving per 4x pixels. The DF paper's 1280x720 has 44x
+      our pixels, which puts its vapg 3.8x and PPG 9.7x better than PT within reach of this trend.
+    * Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
+      and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
+      effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
+      radiance target: 17-323; ``simple``: about 20; the reference image as I_px: 1.8; a constant
+      I_px: 2.0, so the squared path prefix makes the tail, not the noise of I_px). Each D-tree is a
+      spike around one training path that 1 - alpha = 70 % of the samples follow, while paths that
+      find the light elsewhere carry up to 1/alpha per bounce: 93 % of vapg's untrimmed error sits in
+      the top 0.1 % of elements (PT: 13 %).
+    * Checked and correct: the record's pixel (lane // spp, row-major), the sqrt(s·4^-d) build and
+      m = p_g/p, as the VAR code does them (tests/test_vapg_*.py).
+    * Ablations at 192x108 (the ``estimate_*``, ``sqrt_build`` and ``mis_compensation`` options),
+      none of which beats PT: the reference image as I_px 2.18 ± 1.06, floor 0.1 1.65 ± 0.45,
+      unfiltered I_px 1.93 ± 0.04, the last iteration's image 2.54 ± 0.10, no m 2.30 ± 0.02, no sqrt
+      3.72 ± 0.80, render passes only 2.19 ± 0.68, alpha = 0.5 1.34 ± 0.28 (PPG 0.77 ± 0.16),
+      learned alpha 1.41 ± 0.48, ``simple`` 1.08 ± 0.32. The fixed alpha = 0.3 of the protocol hurts
+      vapg much more than PPG.
+    """
     Config = VAPGConfig
     name = "vapg"
