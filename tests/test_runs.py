@@ -172,18 +172,18 @@ def test_lost_samples_reach_the_table_and_the_ranking(tmp_path):
     """End to end: a guide that poisons every 8th lane's pdf loses samples; the sweep's table and
     ranking mark its column and give the count, PT's stays unmarked."""
     from harness import report
-    exp = _exp(tmp_path, BASE.replace("methods: [pt]", "methods: [pt, {method: 'guides:LobeGuide', label: nan, "
+    exp = _exp(tmp_path, BASE.replace("methods: [pt]", "methods: [pt, {method: 'guides:LobeGuide', label: poisoned, "
                                       "config: {nan_every: 8}}]").replace("runs: 1", "runs: 2"))
     out = runner.run_experiment(exp, str(tmp_path / "res"), quiet=True)
     import pandas as pd
     runs = pd.read_csv(f"{out}/runs.csv")
-    lost = int(runs[runs.method == "nan"].n_nonfinite_samples.sum())
+    lost = int(runs[runs.method == "poisoned"].n_nonfinite_samples.sum())
     assert lost > 0 and int(runs[runs.method == "pt"].n_nonfinite_samples.sum()) == 0
     paths = report.write_report(out)
     table = open(paths["table_md"]).read()
     row = next(line for line in table.splitlines() if line.startswith("| cornell-box"))
     pt_cell, nan_cell = row.split("|")[2:4]
     assert "‡" in nan_cell and "‡" not in pt_cell
-    assert f"cornell-box/nan: {lost} non-finite samples zeroed by the tracer" in table
+    assert f"cornell-box/poisoned: {lost} non-finite samples zeroed by the tracer" in table
     assert f"{lost} non-finite samples" in open(paths["ranking"]).read()
     assert "‡" in open(paths["table_tex"]).read() or "ddagger" in open(paths["table_tex"]).read()
