@@ -1,6 +1,6 @@
 """Tracer benchmark: native ``path`` vs our PT on the same scene, interleaved in one process.
 
-Protocol (tracer.md §7.11): one warm-up pass of each side (kernels compiled and cached), then
+Protocol: one warm-up pass of each side (kernels compiled and cached), then
 ``rounds`` rounds of one pass per side in alternating order (A B, B A, ...). Every pass is timed with
 Dr.Jit synchronised (the image is copied to the host, which waits for the kernel). Throughput is
 samples (W·H·spp) per second; the ratio is the median over rounds of native_time / our_time, each

@@ -44,7 +44,7 @@ import drjit as dr  # noqa: E402  (after the variant is set)
 from mitsuba.python.ad.integrators.common import ADIntegrator  # noqa: E402
 
 UNBOUNDED = 0xFFFFFFFF
-# Path-state bytes per lane, rounded up from tracer.md §4 (wavefront 220-500 B, records extra), used
+# Path-state bytes per lane, rounded up from measured path states (wavefront 220-500 B, records extra), used
 # to refuse passes that cannot fit in memory before any work starts.
 BYTES_PER_PATH = {"megakernel": 128, "wavefront": 600, "wavefront+records": 2000}
 
@@ -503,7 +503,7 @@ class Tracer:
         if not self.guide.host:
             return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided, **extra)
         # Evaluate the first half of the bounce once, so the second kernel reads it instead of
-        # recomputing the intersection (tracer.md §6, architecture B).
+        # recomputing the intersection (one intersection per vertex, not two).
         dr.eval(query, u2, wo_bsdf, wo_em, guided, pick, *evaluated)
         dr.sync_thread()
         t0 = time.perf_counter()

@@ -12,17 +12,17 @@ masked Adam and EMA). This module is the guide: the tracer contract, training re
 Per vertex (a host guide: PyTorch on compacted batches of the wavefront's live smooth lanes). DF's
 alpha is constant, so the tracer draws the strategy first and passes ``pick``; the θ-network runs once,
 the φ-network once at the u that will be used (the guide's sample on picked lanes, the BSDF sample's
-u otherwise, spec §7), and once more at the NEE direction (NEE only). The φ-network's grid, SH and
+u otherwise), and once more at the NEE direction (NEE only). The φ-network's grid, SH and
 OneBlob features are computed once and reused for the NEE pass. All rendering uses the EMA weights.
 
 Training (every training pass): the tracer's records (vertices 0..3) carry inputs, f·cos, the mixture
 pdf, the MC incident radiance Li, the NEE found at the vertex and the properties of the next vertex.
 1. NRC steps on y = Ls_nee + f·cos·Li/p, the one-sample estimate of the radiance scattered at x_k
-   (emission at x_k excluded), relative L2 loss on the detached prediction's luminance (§10);
-2. target rewrite, mode 4 (§11): L̂ = next_Le + max(Ŝ(x_{k+1}), 0) where x_{k+1} is a smooth surface
+   (emission at x_k excluded), relative L2 loss on the detached prediction's luminance;
+2. target rewrite, mode 4: L̂ = next_Le + max(Ŝ(x_{k+1}), 0) where x_{k+1} is a smooth surface
    (else the MC Li is kept), then divided channel-wise by Ŝ(x_k) where it exceeds 1e-5; F = mean_c(f·cos·L̂);
-3. DF steps on the KL loss  -F/(p + 1e-5) · log(P_θ(u)·P_φ(v|u) + 1e-5)  (§12) with teacher forcing
-   (φ conditioned on the record's own u), on a uniform random subset of the pass's records (§14).
+3. DF steps on the KL loss  -F/(p + 1e-5) · log(P_θ(u)·P_φ(v|u) + 1e-5) with teacher forcing
+   (φ conditioned on the record's own u), on a uniform random subset of the pass's records.
 After ``end_training`` the raw networks, optimizer states and the whole cache are freed; only the EMA
 networks stay (supplement Table 4: the guiding-only phase holds no training memory).
 
@@ -31,7 +31,7 @@ recommendation:
 * One pass may hold several spp (the harness's ``spp_per_pass``); it is trained as that many of DF's
   1-spp frames: the per-frame batch plan (for n/spp records) is repeated spp times on disjoint random
   chunks, so the optimizer takes as many steps per sample as DF does. Batches and minimum batches
-  scale with the pixel count (``reference_pixels``, spec §14 scaling).
+  scale with the pixel count (``reference_pixels``, scaling).
 * NRC rewrite without a delta-chain walk: a record whose next vertex has no smooth lobe (a delta-only
   surface, a miss) keeps its MC incident radiance; the spec's walk-back over delta records is needed
   only where records are kept at delta vertices, which this tracer never makes. The record of a path
@@ -44,7 +44,7 @@ recommendation:
   BSDFs that expose no roughness attribute). Without product inputs (every surface diffuse) r = 1.
 * Records are a uniform random subset (spec recommendation, ``training_subset: random``); ``prefix``
   reproduces the released code's first-N selection.
-* Non-finite losses or gradients skip the step and are counted (spec §12 safeguard).
+* Non-finite losses or gradients skip the step and are counted, so one bad batch cannot poison the networks.
 * fp32 everywhere (the original trains in fp16 with loss scaling).
 Left out: the 1e-5 added to the throughput division (the tracer divides exactly), fp16, the periodic
 v-seam variant, NRC modes other than 0 (``radiance_cache: false``) and 4.
@@ -101,7 +101,7 @@ class DFConfig(GuideConfig):
     nrc_min_batch: int = 65536
     nrc_steps_per_frame: int = 4        # at least this many NRC steps per spp (disjoint chunks)
     nrc_clamp_negative: bool = True     # clamp Ŝ at 0 in the replace step (spec recommendation)
-    reference_pixels: int = 921600      # 1280x720: the batch constants' resolution (scaled, §14)
+    reference_pixels: int = 921600      # 1280x720: the batch constants' resolution (scaled)
     max_train_depth: int = 4            # records at vertices 0..3 train
     training_subset: str = "random"     # random | prefix (released code: first records in buffer order)
     seed: int = 0
@@ -133,7 +133,7 @@ class DFConfig(GuideConfig):
 
 
 def batch_plan(n: int, batch: int, min_batch: int, max_steps: int) -> list[int]:
-    """DF's per-frame batches (spec §14): full batches, the last one partial and rounded down to a
+    """DF's per-frame batches: full batches, the last one partial and rounded down to a
     multiple of 128, at most ``max_steps``, stopping at the first batch below ``min_batch``."""
     sizes = []
     batch = max(batch - batch % 128, 128)   # a scaled batch stays a multiple of 128, as DF's 393,216
@@ -149,7 +149,7 @@ def batch_plan(n: int, batch: int, min_batch: int, max_steps: int) -> list[int]:
 
 
 def nrc_batch_plan(n: int, cap: int, min_batch: int, min_steps: int) -> list[int]:
-    """The NRC's disjoint chunks (spec §10): n_b = max(n // cap + 1, min_steps), b = min(n // n_b, cap)
+    """The NRC's disjoint chunks: n_b = max(n // cap + 1, min_steps), b = min(n // n_b, cap)
     rounded down to 128; nothing when b < min_batch."""
     n_b = max(n // cap + 1, min_steps)
     b = min(n // n_b, cap)
@@ -158,7 +158,7 @@ def nrc_batch_plan(n: int, cap: int, min_batch: int, min_steps: int) -> list[int
 
 
 def rewrite_targets(bsdf_cos, Li, next_Le, next_query, S_own, S_next, clamp_negative=True):
-    """DF's loss weights F with the NRC, mode 4 (spec §11.1-11.3), for (N, 3) torch tensors.
+    """DF's loss weights F with the NRC, mode 4, for (N, 3) torch tensors.
 
     Replace: where the record's ray reached a smooth surface, its MC incident radiance becomes the
     next vertex's emission plus the cache there, L̂ = next_Le + Ŝ(x_{k+1}) (Ŝ clamped at 0 unless
@@ -201,7 +201,7 @@ class DistributionFactorization(Guide):
             grid_per_level_scale=c.grid_per_level_scale, width=c.width, hidden_layers=c.hidden_layers)
         self.nrc = (df_core.NRCTrainer(lr=c.nrc_lr, l2=c.l2, ema_decay=c.nrc_ema_decay)
                     if c.radiance_cache else None)
-        self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it (spec §13)
+        self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it
         # position box (centre, extent); the unit cube until prepare() sees the scene
         self.box = (self.torch.full((3,), 0.5), self.torch.ones(3))
         self.scale = 1.0
@@ -224,7 +224,7 @@ class DistributionFactorization(Guide):
             print(f"warning: {self.name}: scene bounds are not finite; positions are mapped from the unit cube",
                   file=sys.stderr)
             lo, hi = np.zeros(3), np.ones(3)
-        # spec §6: inflate by 0.5 % of the diagonal, then x -> 0.5 + (x - centre)/extent
+        # inflate by 0.5 % of the diagonal, then x -> 0.5 + (x - centre)/extent
         pad = 0.005 * float(np.linalg.norm(hi - lo))
         lo, hi = lo - pad, hi + pad
         extent = np.maximum(hi - lo, 1e-6)
@@ -244,7 +244,7 @@ class DistributionFactorization(Guide):
             self.box = tuple(x.to(self.device) for x in self.box)
         self.inference = self.trainer.ema.module
 
-    # ---- inputs (spec §6) -----------------------------------------------------------------------------
+    # ---- inputs -----------------------------------------------------------------------------
     def _position(self, p):
         centre, extent = self.box
         return 0.5 + (p - centre) / extent
@@ -276,7 +276,7 @@ class DistributionFactorization(Guide):
                             None if query.roughness is None else query.roughness.torch().to(self.device))
             xi_u, xi_v = u2.x.torch().to(self.device), u2.y.torch().to(self.device)
             # strategy chosen first (pick): one φ pass at the u that will be used, the guide's own
-            # sample or the BSDF sample's (spec §7), and one more at the light direction
+            # sample or the BSDF sample's, and one more at the light direction
             guided = torch.ones_like(xi_u, dtype=torch.bool) if pick is None else pick.torch().to(self.device).bool()
             wo_b = self._vec(wo_bsdf)
             wo, pdf_wo, pdf_nee = core.guide_vertex(self.inference, pos, wi, aux, xi_u, xi_v, guided, wo_b, mode,
@@ -375,10 +375,10 @@ class DistributionFactorization(Guide):
         return (self._position(p), wi, self._aux(n, roughness), albedo_d, albedo_s)
 
     def _nrc_targets(self, b, spp):
-        """Train the cache on this pass's records, then rewrite the DF targets (mode 4, spec §11)."""
+        """Train the cache on this pass's records, then rewrite the DF targets (mode 4)."""
         torch, c = self.torch, self.config
         own = self._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"], b["albedo_specular"])
-        # L_s(x_k) estimate: NEE at x_k plus the BSDF-sampled tail, emission at x_k excluded (§10)
+        # L_s(x_k) estimate: NEE at x_k plus the BSDF-sampled tail, emission at x_k excluded
         y = b["Ls_nee"] + b["bsdf_cos"] * b["Li"] / b["pdf"][:, None]
         n = y.shape[0]
         # a pass of spp samples is treated as spp of DF's 1-spp frames: one frame's plan, spp times

@@ -4,16 +4,16 @@ spec ``shared/specs/df.md`` (section numbers below refer to it).
 
 This module is PyTorch only (no Mitsuba, no Dr.Jit). It holds
 
-* the directional domain, square <-> sphere, u = (1 - z)/2, v = phi/(2 pi), pdf_omega = p(u, v)/(4 pi) (§3);
+* the directional domain, square <-> sphere, u = (1 - z)/2, v = phi/(2 pi), pdf_omega = p(u, v)/(4 pi);
 * the 1-D densities of DF-N ("nearest") and DF-L ("linear", flat half bins, no seam wrap), their CDF and
-  exact inversion with the stable quadratic root (§4, §5);
+  exact inversion with the stable quadratic root;
 * the encodings: dense multi-resolution grid, spherical harmonics (bands 0..3), OneBlob, triangle wave,
-  frequency (§6, §10);
+  frequency;
 * the two guide networks (:class:`DFNetwork`) and the neural radiance cache (:class:`RadianceCache`), both
-  bias-free MLPs fed explicit constant-one padding (§6, §10);
-* the losses (§10, §12), the masked (sparse) Adam and the zero-started, bias-corrected EMA (§13);
+  bias-free MLPs fed explicit constant-one padding;
+* the losses, the masked (sparse) Adam and the zero-started, bias-corrected EMA;
 * trainers bundling network, EMA and optimizers (:class:`DFTrainer`, :class:`NRCTrainer`), guide helpers
-  for one bounce (:func:`guide_sample`, :func:`guide_pdf`, :func:`guide_vertex`, §7) and a benchmark
+  for one bounce (:func:`guide_sample`, :func:`guide_pdf`, :func:`guide_vertex`) and a benchmark
   (:func:`time_ops`).
 
 Tensors are float32; the 1-D density code is dtype-generic (the tests run it in float64). Threads are left
@@ -22,11 +22,11 @@ to the caller (``torch.set_num_threads``). Seeding is the caller's (``torch.manu
 Deviations from the spec (each a keyword argument; the default is the spec / paper behaviour):
 
 * ``DenseGrid(wrap=True)`` / ``DFNetwork(grid_wrap=True)``: the top-corner overflow is wrapped modulo the
-  level size as in tiny-cuda-nn; ``False`` clamps corner coordinates to ``res - 1`` (§6's labelled option).
+  level size as in tiny-cuda-nn; ``False`` clamps corner coordinates to ``res - 1`` (an option, off by default).
 * ``DFTrainer`` / ``NRCTrainer`` / ``MaskedAdam`` learning rates, betas, eps, L2 and EMA decays are
-  arguments with the §2 values as defaults.
+  arguments with the paper's values as defaults.
 
-Not implemented: the periodic φ seam (§4's optional variant); fp16 + loss scale (fp32 throughout, §6).
+Not implemented: the periodic φ seam (optional variant); fp16 + loss scale (fp32 throughout).
 
 Implementation notes (no behavioural difference for the inputs the spec produces):
 
@@ -34,9 +34,9 @@ Implementation notes (no behavioural difference for the inputs the spec produces
   positions inside the inflated AABB, (wi + 1)/2 and the aux values already satisfy (tiny-cuda-nn would
   form unsigned-wrapped indices outside). ``pdf_1d`` clamps t to [0, 1].
 * ``MaskedAdam`` tests "gradient exactly zero" per grid *entry* (row of ``features`` values) and keeps per-row
-  step counters, as §13 states; tiny-cuda-nn tests each scalar, which differs only when a touched entry
+  step counters (the released code's behaviour); tiny-cuda-nn tests each scalar, which differs only when a touched entry
   has some features with exactly zero gradient. Non-finite gradients skip the step and are counted
-  (§12's recommended safeguard).
+  (recommended safeguard).
 * The first MLP layer is evaluated as a sum of one matrix product per input block plus the row sums of the
   padding columns (the ones' contribution), instead of concatenating the 64/80-wide input; this is the same
   function and the same parameters (``theta_input``/``phi_input`` still build the padded inputs).
@@ -55,7 +55,7 @@ import torch.nn as nn
 
 INV_FOUR_PI = 1.0 / (4.0 * math.pi)
 TWO_PI = 2.0 * math.pi
-ONE_MINUS_EPS = 1.0 - 1e-5   # §5: final clamp of a sampled coordinate
+ONE_MINUS_EPS = 1.0 - 1e-5   # final clamp of a sampled coordinate
 MODES = ("nearest", "linear")
 
 
@@ -65,7 +65,7 @@ def _check_mode(mode: str) -> str:
     return mode
 
 
-# ==== §3 directional domain ===============================================================================
+# ==== directional domain ===============================================================================
 def sphere_to_square(wo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 3) unit directions -> u = (1 - z)/2 in [0, 1], v = atan2(y, x)/(2 pi) wrapped into [0, 1)."""
     z = wo[:, 2].clamp(-1.0, 1.0)
@@ -85,7 +85,7 @@ def square_to_sphere(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1)
 
 
-# ==== §4 1-D densities ====================================================================================
+# ==== 1-D densities ====================================================================================
 def bin_densities(logits: torch.Tensor) -> torch.Tensor:
     """Bin values P = N * softmax(logits): densities on [0, 1] with sum(P)/N = 1."""
     return logits.shape[-1] * torch.softmax(logits, dim=-1)
@@ -112,7 +112,7 @@ def pdf_1d(P: torch.Tensor, t: torch.Tensor, mode: str) -> torch.Tensor:
 
 
 def _segment_masses(P: torch.Tensor, mode: str) -> torch.Tensor:
-    """Masses of the sampling segments: N bins (nearest) or N + 1 segments (linear, §5 table)."""
+    """Masses of the sampling segments: N bins (nearest) or N + 1 segments (linear, table)."""
     n = P.shape[1]
     if mode == "nearest":
         return P * (1.0 / n)
@@ -187,7 +187,7 @@ def sample_1d(P: torch.Tensor, xi: torch.Tensor, mode: str) -> tuple[torch.Tenso
     return t, pdf_1d(P, t, mode)
 
 
-# ==== §6, §10 encodings ===================================================================================
+# ==== encodings ===================================================================================
 def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """table[index] for a 2-D float32 table; 16- and 8-byte rows are copied as one complex element each
     (about 1.5x faster than row-wise index_select on CPU). index: flat int32/int64."""
@@ -237,7 +237,7 @@ class _GridInterpolate(torch.autograd.Function):
 
 
 class DenseGrid(nn.Module):
-    """tiny-cuda-nn style dense multi-resolution grid (§6) with smoothstep interpolation.
+    """tiny-cuda-nn style dense multi-resolution grid with smoothstep interpolation.
 
     Level l: scale s_l = base * per_level_scale^l - 1, res_l = ceil(s_l) + 1 vertices per axis, size res_l^3
     rounded up to a multiple of 8. Lookup c = x s_l + 0.5, i = floor(c), t = c - i, weight t^2 (3 - 2t);
@@ -360,7 +360,7 @@ def spherical_harmonics_deg4(d: torch.Tensor) -> torch.Tensor:
 
 
 def one_blob(x: torch.Tensor, bins: int = 4) -> torch.Tensor:
-    """OneBlob (§6): (B, D) values in [0, 1] -> (B, D*bins); bin j of a value t holds the mass over
+    """OneBlob: (B, D) values in [0, 1] -> (B, D*bins); bin j of a value t holds the mass over
     [j/n, (j+1)/n] of a quartic kernel of radius 1/n centred at t, with copies at t - 1 and t + 1
     (wrap-around). The bins of one value sum to 1. Layout: value-major.
 
@@ -380,14 +380,14 @@ def one_blob(x: torch.Tensor, bins: int = 4) -> torch.Tensor:
 
 
 def triangle_wave(u: torch.Tensor, frequencies: int = 12) -> torch.Tensor:
-    """(B,) -> (B, frequencies): s_j = u 2^(j-1) + j/4, feature 4 |s_j - floor(s_j) - 1/2| - 1 (§6)."""
+    """(B,) -> (B, frequencies): s_j = u 2^(j-1) + j/4, feature 4 |s_j - floor(s_j) - 1/2| - 1."""
     j = torch.arange(frequencies, dtype=u.dtype, device=u.device)
     s = u[:, None] * torch.exp2(j - 1.0) + 0.25 * j
     return 4.0 * torch.abs(s - torch.floor(s) - 0.5) - 1.0
 
 
 def frequency_encoding(x: torch.Tensor, octaves: int = 12) -> torch.Tensor:
-    """(B, D) -> (B, D*2*octaves): sin(2^j pi x_d), cos(2^j pi x_d), j = 0..octaves-1 (NRC, §10).
+    """(B, D) -> (B, D*2*octaves): sin(2^j pi x_d), cos(2^j pi x_d), j = 0..octaves-1 (NRC).
     Layout per dimension d: (sin j=0, cos j=0, sin j=1, ...), like tiny-cuda-nn."""
     f = torch.exp2(torch.arange(octaves, dtype=x.dtype, device=x.device)) * math.pi
     a = x[..., None] * f                                                                  # (B, D, J)
@@ -436,7 +436,7 @@ def _matrices(module: nn.Module) -> list[nn.Parameter]:
 
 class DFNetwork(nn.Module):
     """The θ-net (marginal over u, ``n_theta`` bins) and the φ-net (conditional over v given u, ``n_phi``
-    bins), each a dense grid + MLP (§6). Inputs: ``pos`` (B, 3) in [0, 1]^3, ``wi`` (B, 3) unit world-space
+    bins), each a dense grid + MLP. Inputs: ``pos`` (B, 3) in [0, 1]^3, ``wi`` (B, 3) unit world-space
     vector towards the previous vertex, ``aux`` (B, 3) = (theta_n/pi, phi_n/(2 pi), 1 - exp(-r)).
 
     θ input: grid 32 | SH 16 | OneBlob(aux) 12 | ones 4 = 64.
@@ -462,7 +462,7 @@ class DFNetwork(nn.Module):
         self.theta_mlp = mlp(self.theta_in, width, hidden_layers, n_theta)
         self.phi_mlp = mlp(self.phi_in, width, hidden_layers, n_phi)
 
-    # -- parameter groups for the optimizers (§13) --
+    # -- parameter groups for the optimizers --
     def theta_parameters(self) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
         """(MLP matrices, grid tables) of the θ-net."""
         return _matrices(self.theta_mlp), [self.theta_grid.table]
@@ -525,14 +525,14 @@ class DFNetwork(nn.Module):
         return self._theta_mlp_from_parts(g_theta, feat), feat
 
     def u_condition(self, u: torch.Tensor, mode: str) -> torch.Tensor:
-        """φ-net conditioning (§4): continuous u (linear) or floor(n_theta u)/n_theta (nearest)."""
+        """φ-net conditioning: continuous u (linear) or floor(n_theta u)/n_theta (nearest)."""
         if _check_mode(mode) == "linear":
             return u
         return torch.floor(u * self.n_theta).clamp_(max=self.n_theta - 1) * (1.0 / self.n_theta)
 
 
 class RadianceCache(nn.Module):
-    """Neural radiance cache (§10): frequency(pos) 72 | OneBlob((wi+1)/2, aux) 24 | albedos 6 | ones 10 = 112
+    """Neural radiance cache: frequency(pos) 72 | OneBlob((wi+1)/2, aux) 24 | albedos 6 | ones 10 = 112
     -> MLP (width 64, 5 hidden layers, no biases) -> RGB (unconstrained)."""
 
     def __init__(self, octaves: int = 12, oneblob_bins: int = 4, width: int = 64, hidden_layers: int = 5):
@@ -555,7 +555,7 @@ class RadianceCache(nn.Module):
 
 # ==== losses ==============================================================================================
 def df_loss(P_theta_at_u: torch.Tensor, P_phi_at_v: torch.Tensor, F: torch.Tensor, p: torch.Tensor):
-    """§12: mean_b -(F_b / (p_b + 1e-5)) log(P_θ(u_b) P_φ(v_b | u_b) + 1e-5) (square-domain density)."""
+    """mean_b -(F_b / (p_b + 1e-5)) log(P_θ(u_b) P_φ(v_b | u_b) + 1e-5) (square-domain density)."""
     return torch.mean(-(F / (p + 1e-5)) * torch.log(P_theta_at_u * P_phi_at_v + 1e-5))
 
 
@@ -564,14 +564,14 @@ def luminance(rgb: torch.Tensor) -> torch.Tensor:
 
 
 def nrc_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """§10: mean over B*3 of (pred - target)^2 / (lum(pred)^2 + 0.01), the luminance detached."""
+    """mean over B*3 of (pred - target)^2 / (lum(pred)^2 + 0.01), the luminance detached."""
     lum = luminance(pred).detach()
     return torch.mean((pred - target) ** 2 / (lum * lum + 0.01)[:, None])
 
 
-# ==== §13 optimizer and EMA ===============================================================================
+# ==== optimizer and EMA ===============================================================================
 class MaskedAdam(torch.optim.Optimizer):
-    """Adam with tiny-cuda-nn semantics (§13).
+    """Adam with tiny-cuda-nn semantics.
 
     * L2 (group key ``l2``) is added to the gradient (not decoupled); give it to MLP matrices only.
     * Each parameter has its own step count; lr_t = lr sqrt(1 - β2^t) / (1 - β1^t);
@@ -675,7 +675,7 @@ class MaskedAdam(torch.optim.Optimizer):
 
 
 class EMA:
-    """Zero-started, bias-corrected exponential moving average of a module's parameters (§13):
+    """Zero-started, bias-corrected exponential moving average of a module's parameters:
     e_t = (γ (1 - γ^(t-1)) e_{t-1} + (1 - γ) w_t) / (1 - γ^t), so e_1 = w_1. ``module`` is a full copy used
     for inference; before the first update all its parameters are zero (DF: uniform guide)."""
 
@@ -704,7 +704,7 @@ class EMA:
 
 # ==== trainers ============================================================================================
 class DFTrainer:
-    """DFNetwork (raw, trained), its EMA (rendering) and one MaskedAdam per net (§13). ``mode`` is
+    """DFNetwork (raw, trained), its EMA (rendering) and one MaskedAdam per net. ``mode`` is
     "linear" (DF-L) or "nearest" (DF-N)."""
 
     def __init__(self, mode: str = "linear", lr: float = 3e-2, betas: tuple[float, float] = (0.9, 0.99),
@@ -799,7 +799,7 @@ class NRCTrainer:
             return self.ema.module(*self._args(inputs))
 
 
-# ==== guide evaluation (§7) ===============================================================================
+# ==== guide evaluation ===============================================================================
 def guide_sample(net: DFNetwork, pos, wi, aux, xi_u, xi_v, mode: str):
     """Sample the factorised guide: returns (wo (B, 3), pdf_omega (B,), u, v)."""
     theta_logits, phi_feat = net.theta_logits_and_phi_features(pos, wi, aux)
@@ -818,7 +818,7 @@ def guide_pdf(net: DFNetwork, pos, wi, aux, wo, mode: str) -> torch.Tensor:
 
 
 def guide_vertex(net: DFNetwork, pos, wi, aux, xi_u, xi_v, guided, wo_bsdf, mode: str, wo_nee=None):
-    """One bounce as in §7, one θ pass and one φ pass for all lanes: guided lanes sample (u, v) from the
+    """One bounce: one θ pass and one φ pass for all lanes: guided lanes sample (u, v) from the
     guide, the other lanes take the square coordinates of the (world-space) BSDF direction ``wo_bsdf``, and
     the φ-net is conditioned on that u. Returns (wo, q(wo)) and, with ``wo_nee``, q at the NEE direction
     (a second φ pass reusing the features)."""
@@ -844,7 +844,7 @@ def guide_vertex(net: DFNetwork, pos, wi, aux, xi_u, xi_v, guided, wo_bsdf, mode
     return wo, q, q_l
 
 
-# ==== input helpers (§6) ==================================================================================
+# ==== input helpers ==================================================================================
 def normalise_position(x: torch.Tensor, bbox_min: Sequence[float], bbox_max: Sequence[float]) -> torch.Tensor:
     """AABB inflated by 0.005 * |diagonal| per side, then x -> 0.5 + (x - centre)/extent, about [0, 1]^3."""
     lo = torch.as_tensor(bbox_min, dtype=x.dtype, device=x.device)

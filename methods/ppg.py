@@ -10,7 +10,7 @@ passes.
 
 Options (:class:`PPGConfig`):
 
-* ``distribution`` (spec §12): ``radiance`` (PPG: RGB mean of L_i, divided by the mixture pdf once);
+* ``distribution``: ``radiance`` (PPG: RGB mean of L_i, divided by the mixture pdf once);
   ``simple`` ((mean(f·cos·L)·m)²) and ``full`` ((mean(acc·p/I_px)·m)², the default of ``vapg``), with
   the MIS compensation m = p_g/p (1 before the first build and in guide holes), the sqrt(s·4^-d) leaf
   transform at build, and I_px from the training passes' images (:meth:`Guide.observe_pass`): three
@@ -25,21 +25,21 @@ Options (:class:`PPGConfig`):
 * ``directional_filter``: ``box`` (default; a square of the receiving building leaf's size, the part
   outside [0,1]² lost, no seam wrap) or ``nearest``.
 * ``selection``: ``fixed`` α = ``bsdf_fraction`` (0.5; the paper preset sets 0.3) or ``learned``: one
-  logit per S-tree leaf, Adam on the KL (or ``var``) loss of spec §8, θ ∈ [-20, 20], α ∈ [2e-9,
+  logit per S-tree leaf, Adam on the KL (or ``var``) loss, θ ∈ [-20, 20], α ∈ [2e-9,
   1 - 2e-9], state copied to both children on a split, α uploaded as an evaluated per-leaf array
   gathered by leaf (never a literal, which would recompile the kernels). For ``simple``/``full`` the
   loss sees the relative full integrand, as the VAR code.
-* ``combination`` (spec §11.3): ``all`` (default, the harness's equal-weight accumulation, the DF
+* ``combination``: ``all`` (default, the harness's equal-weight accumulation, the DF
   protocol), ``discard`` (the last group of passes only: the frozen render passes, or the running
   iteration at a checkpoint during training), ``inversevar`` (the last <= 4 groups weighted by
   N_k/σ̂²_k, with σ̂² from per-pixel sample moments the tracer returns) and ``inversevar_code``
   (1/σ̂²_k, the PPG code's weights). Groups are PPG iterations (``image_group`` from :meth:`update`)
   and the render passes, which the runner sums separately (:meth:`Guide.combine_images`).
-* NEE interaction (spec §9): the tracer's ``record_target`` (``weighted`` / ``full`` / ``indirect``)
+* NEE interaction: the tracer's ``record_target`` (``weighted`` / ``full`` / ``indirect``)
   decides what a record's L_i holds (PPG's ``always`` = ``indirect``, ``never`` = tracer ``nee: false``);
   ``nee_mode: kickstart`` is the PPG code's own mode (see the deviations below).
 
-Safeguards (spec §13): records with p <= 0 or non-finite/negative acc or f·cos are rejected and
+Safeguards: records with p <= 0 or non-finite/negative acc or f·cos are rejected and
 counted; L_c = acc_c/β_c only where β_c·p > 1e-4 (anti-firefly); enormous finite values are kept and
 splatted as they are (float64 sums); W counts records whose value is 0; no finite scene bounds, or
 no training energy at all, leave BSDF sampling in force with a warning.
@@ -56,7 +56,7 @@ Deviations from the spec, and why:
   passes only. Delta-lobe and null records do not train α (the tracer never records delta vertices).
 * ``discard``/``inversevar`` combine the harness's groups: with an spp budget the final group is the
   render share of the budget, not PPG's extended final iteration.
-* NEE interaction, the PPG code's ``kickstart`` (``nee_mode: kickstart``, spec §9): NEE is on for a pass
+* NEE interaction, the PPG code's ``kickstart`` (``nee_mode: kickstart``): NEE is on for a pass
   while the training spp rendered before its iteration started is below ``kickstart_spp`` (128), off
   afterwards (a guide may switch the tracer's NEE per pass, :meth:`Guide.pass_nee`). The render passes
   count as one more iteration that starts at the total training spp: NEE is off in them once training
@@ -68,7 +68,7 @@ Deviations from the spec, and why:
 Left out: the 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
 default). The optional S-tree memory cap (off by default in the spec).
 
-Conventions (spec §3, §5): the square is the cylindrical equal-area map of the full sphere,
+Conventions: the square is the cylindrical equal-area map of the full sphere,
 ``u = (z + 1) / 2``, ``v = phi / (2 pi)``, so ``pdf_omega = pdf_square / (4 pi)``. A D-tree node has four
 slots; slot ``i`` covers ``u >= 1/2`` when ``i & 1`` and ``v >= 1/2`` when ``i & 2``. Slot energies are
 float64. A child index of -1 marks a leaf slot.
@@ -82,11 +82,11 @@ from dataclasses import dataclass
 import numpy as np
 
 INV_FOUR_PI = 1.0 / (4.0 * math.pi)
-MAX_DEPTH = 20          # spec §5.1: depth 1 = the root's slots
+MAX_DEPTH = 20          # depth 1 = the root's slots
 MAX_NODES = 65535       # per tree, the reference code's uint16 cap, kept for fidelity
 
 
-# ---- direction <-> square (spec §3) -------------------------------------------------------------------
+# ---- direction <-> square -------------------------------------------------------------------
 def dir_to_square_np(d: np.ndarray) -> np.ndarray:
     """(N, 3) unit directions -> (N, 2) points in [0, 1)^2; a non-finite direction maps to (0, 0)."""
     z = np.clip(d[:, 2], -1.0, 1.0)
@@ -153,11 +153,11 @@ class DTreeForest:
     def nodes_per_tree(self) -> np.ndarray:
         return np.bincount(self.tree_of, minlength=self.n_trees)
 
-    # ---- build (spec §5.3) ----------------------------------------------------------------------------
+    # ---- build ----------------------------------------------------------------------------
     def build(self, sqrt_leaves: bool = False) -> None:
         """Bottom-up sums, level by level (children are always deeper than their parents), then S.
 
-        ``sqrt_leaves`` (vapg, spec §12.2): every leaf slot s first becomes sqrt(s·4^-d), the integral
+        ``sqrt_leaves`` (vapg): every leaf slot s first becomes sqrt(s·4^-d), the integral
         of sqrt(density) over the cell, so the pdf follows the square root of the learned second moment."""
         if sqrt_leaves:
             leaf = self.child < 0
@@ -178,7 +178,7 @@ class DTreeForest:
         parent_slot[self.child[nodes, slots]] = slots
         return parent_node, parent_slot
 
-    # ---- reset (spec §5.2) ----------------------------------------------------------------------------
+    # ---- reset ----------------------------------------------------------------------------
     def reset(self, rho: float, max_depth: int = MAX_DEPTH) -> "DTreeForest":
         """A new (empty) building forest whose topology is this forest refined/pruned by the energy test.
 
@@ -253,9 +253,8 @@ class DTreeForest:
 
     def splat(self, tree: np.ndarray, uv: np.ndarray, value: np.ndarray, weight: np.ndarray,
               directional: str = "nearest") -> dict:
-        """Add value·weight to the trees ``tree`` at ``uv`` through the directional filter (spec §6.5:
-        ``nearest`` leaf cell or ``box``); W += weight. Non-finite or non-positive weights are dropped;
-        a record with value <= 0 still counts toward W (spec §6.3). Returns counts."""
+        """Add value·weight to the trees ``tree`` at ``uv`` through the directional filter (``nearest`` leaf cell or ``box``); W += weight. Non-finite or non-positive weights are dropped;
+        a record with value <= 0 still counts toward W. Returns counts."""
         ok_w = np.isfinite(weight) & (weight > 0)
         self.weight += np.bincount(tree[ok_w], weights=weight[ok_w], minlength=self.n_trees)
         ok_e = ok_w & np.isfinite(value) & (value > 0)
@@ -273,7 +272,7 @@ class DTreeForest:
         return self.splat(tree, uv, value, weight, "nearest")
 
     def _box_cells(self, tree: np.ndarray, uv: np.ndarray, energy: np.ndarray):
-        """The directional box filter (spec §6.5): a square of the side h = 2^-d of the building-tree
+        """The directional box filter: a square of the side h = 2^-d of the building-tree
         leaf that holds ``uv``, centred on it, spread over every leaf cell it overlaps by area. The part
         outside [0,1]^2 is lost (no wrap at the seam, no pole handling), as in the reference code.
 
@@ -306,7 +305,7 @@ class DTreeForest:
 
     # ---- pdf (host reference of the Dr.Jit version) --------------------------------------------------------
     def pdf_np(self, tree: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        """Solid-angle pdf (spec §5.4): uniform 1/(4 pi) for an empty tree, 0 in holes."""
+        """Solid-angle pdf: uniform 1/(4 pi) for an empty tree, 0 in holes."""
         node = self.root[tree].astype(np.int64)
         u, v = uv[:, 0].astype(np.float64).copy(), uv[:, 1].astype(np.float64).copy()
         p = np.ones(len(tree))
@@ -377,7 +376,7 @@ def device_pdf(mi, dr, forest: DeviceForest, tree, uv, active=True):
 
 
 def device_sample(mi, dr, forest: DeviceForest, tree, u2, active=True):
-    """Warp a 2D sample through the trees (spec §5.5): returns (square point, solid-angle pdf).
+    """Warp a 2D sample through the trees: returns (square point, solid-angle pdf).
 
     One 2D sample per guided sample, rescaled level by level in float64 (about 2 bits per level), so
     the sampler's dimension count stays fixed. The column is chosen with P(u < 1/2) = (s0 + s2)/t, the
@@ -443,7 +442,7 @@ def take_trees(f: DTreeForest, trees: np.ndarray) -> DTreeForest:
                        weight=f.weight[trees].copy())
 
 
-# ---- spatial binary tree (spec §4) -------------------------------------------------------------------------
+# ---- spatial binary tree -------------------------------------------------------------------------
 @dataclass
 class STree:
     """Binary tree over the scene's bounding cube; leaf ``n`` owns D-tree ``leaf_tree[n]``."""
@@ -481,7 +480,7 @@ class STree:
         return node, self.leaf_tree[node], size
 
     def box_overlaps(self, x: np.ndarray, size: np.ndarray):
-        """The spatial box filter (spec §6.4): every leaf overlapping the box of edge ``size`` (N, 3)
+        """The spatial box filter: every leaf overlapping the box of edge ``size`` (N, 3)
         centred on ``x`` (N, 3), with the overlapped share Vol(B ∩ L)/Vol(B) of the box. The part of
         the box outside the cube is lost, not renormalised. Returns (record index, D-tree id, share).
 
@@ -583,11 +582,11 @@ def device_stree_lookup(mi, dr, st: dict, p, active=True, with_size: bool = Fals
 
 
 def stree_threshold(c: float, k: int, spp_per_pass: int) -> int:
-    """T_k = floor(c·sqrt(2^k·spp_per_pass/4)): a leaf splits when its iteration weight exceeds it (§4)."""
+    """T_k = floor(c·sqrt(2^k·spp_per_pass/4)): a leaf splits when its iteration weight exceeds it."""
     return math.floor(c * math.sqrt(2 ** k * spp_per_pass / 4))
 
 
-# ---- pixel estimate (vapg ``full``, spec §12.3) and image combination (spec §11.3) ----------------------------
+# ---- pixel estimate (vapg ``full``) and image combination ----------------------------
 def box_sum(a: np.ndarray, half_width: int, axis: int) -> np.ndarray:
     """Sum over the window [i - W, i + W] along ``axis`` with clamp-to-edge borders (cumulative sums)."""
     pad = [(0, 0)] * a.ndim
@@ -623,7 +622,7 @@ LUMINANCE = np.array([0.212671, 0.715160, 0.072169])
 
 
 def iteration_variance(group) -> float:
-    """PPG's per-sample variance σ̂²_k of one iteration's image (spec §11.3): the sum over pixels of
+    """PPG's per-sample variance σ̂²_k of one iteration's image: the sum over pixels of
     min(lum(Σx² - (Σx)²/N), 10^4), divided by n_pixels·(N - 1); NaN when N < 2."""
     if group.moments is None or group.spp < 2:
         return float("nan")
@@ -657,7 +656,7 @@ def combination_weights(groups, mode: str):
     return weights.tolist()
 
 
-# ---- learned BSDF-selection probability (spec §8) ------------------------------------------------------------
+# ---- learned BSDF-selection probability ------------------------------------------------------------
 class SelectionAdam:
     """One logit θ per S-tree leaf (α = σ(θ), θ₀ = 0), trained with Adam on PPG's KL (or variance) loss.
 
@@ -740,7 +739,7 @@ SELECTIONS = ("fixed", "learned")
 SELECTION_LOSSES = ("kl", "var")
 COMBINATIONS = ("all", "discard", "inversevar", "inversevar_code")
 NEE_MODES = ("tracer", "kickstart")
-FIREFLY_BETA_PDF = 1e-4  # spec §6.2: L_c only where β_{k+1,c}·p > 1e-4 (PPG commit 368a449)
+FIREFLY_BETA_PDF = 1e-4  # L_c only where β_{k+1,c}·p > 1e-4 (PPG commit 368a449)
 
 
 def _choice(key, value, allowed):
@@ -750,28 +749,28 @@ def _choice(key, value, allowed):
 
 @dataclass(frozen=True)
 class PPGConfig(GuideConfig):
-    """Defaults: the spec's practical preset (§2) with a fixed α (the paper preset sets 0.3)."""
+    """Defaults: the practical preset with a fixed α (the paper preset sets 0.3)."""
     spatial_threshold: float = 4000.0   # c: a leaf splits when its iteration weight > c·sqrt(2^k·spp/4)
     rho: float = 0.01                   # D-tree split share
     max_depth: int = MAX_DEPTH          # D-tree depth cap
     bsdf_fraction: float = 0.5          # alpha with selection = fixed
-    selection: str = "fixed"            # fixed (bsdf_fraction) | learned (per S-tree leaf, Adam, spec §8)
+    selection: str = "fixed"            # fixed (bsdf_fraction) | learned (per S-tree leaf, Adam)
     selection_loss: str = "kl"          # learned selection: kl | var (exponent 1 | 2 of P/q)
     selection_max_steps: int = 256      # learned selection: at most this many Adam steps per leaf and pass
-    distribution: str = "radiance"      # splatted target: radiance (ppg) | simple | full (vapg, spec §12)
+    distribution: str = "radiance"      # splatted target: radiance (ppg) | simple | full (vapg)
     spatial_filter: str = "stochastic"  # stochastic (jitter within the record's leaf box) | box | nearest
     directional_filter: str = "box"     # box (square of the receiving leaf's size) | nearest
     combination: str = "all"            # all (harness equal weight) | discard | inversevar | inversevar_code
-    nee_mode: str = "tracer"            # tracer (its nee/record_target hold) | kickstart (PPG code, spec §9)
+    nee_mode: str = "tracer"            # tracer (its nee/record_target hold) | kickstart (PPG code)
     kickstart_spp: int = 128            # kickstart: NEE while the training spp at the iteration's start is below this
     seed: int = 0                       # seeds the spatial-filter jitter
-    # vapg ablations (spec §12; defaults = the spec's behaviour)
+    # vapg ablations (defaults = the published method)
     estimate_floor: float = 1e-3        # full: offset added to the smoothed pixel estimate I_px
     estimate_filter: str = "box"        # full: box (VAR's 3-round box sum) | none (the raw training image)
     estimate_frames: str = "all"        # full: all training passes so far (GPU port) | last iteration (VAR code)
     estimate_image: str = ""            # full: an EXR used as I_px instead (oracle ablation; "" = learned)
-    sqrt_build: bool = True             # simple/full: sqrt(s·4^-d) leaf transform at build (spec §12.2)
-    mis_compensation: bool = True       # simple/full: the factor m = p_g/p in the target (spec §12.1)
+    sqrt_build: bool = True             # simple/full: sqrt(s·4^-d) leaf transform at build
+    mis_compensation: bool = True       # simple/full: the factor m = p_g/p in the target
 
     def __post_init__(self):
         if not self.spatial_threshold > 0:
@@ -901,7 +900,7 @@ class PPG(Guide):
 
     @staticmethod
     def _nee_records(records):
-        """kickstart's extra records (spec §9): at x_k, direction ω_l, L̂ = Le·w_l, p = p_l; the
+        """kickstart's extra records: at x_k, direction ω_l, L̂ = Le·w_l, p = p_l; the
         "throughput" β_k·f·cos/p_l is not recorded, so β is 1 (the anti-firefly test is skipped)."""
         import drjit as dr
         import mitsuba as mi
@@ -921,13 +920,13 @@ class PPG(Guide):
         c = self.config
         r = {k: v.astype(np.float64) if v.dtype.kind == "f" else v for k, v in records.numpy().items()}
         pdf, beta, fcos = r["pdf"], r["beta"], r["bsdf_cos"]
-        acc = r["Li"] * beta                     # radiance accumulated after the record (spec §6.1)
-        # spec §6.2/§13: reject p <= 0 and non-finite or negative acc or f·cos (not even W counts)
+        acc = r["Li"] * beta                     # radiance accumulated after the record
+        # /reject p <= 0 and non-finite or negative acc or f·cos (not even W counts)
         valid = (np.all(np.isfinite(acc) & (acc >= 0), axis=1) & np.all(np.isfinite(fcos) & (fcos >= 0), axis=1)
                  & np.isfinite(pdf) & (pdf > 0))
         pdf = np.where(valid, pdf, 1.0)
         acc, fcos = np.where(valid[:, None], acc, 0.0), np.where(valid[:, None], fcos, 0.0)
-        # anti-firefly (§6.2): L_c = acc_c/β_c only where β_c·p > 1e-4 (a negligible prefix·BSDF)
+        # anti-firefly: L_c = acc_c/β_c only where β_c·p > 1e-4 (a negligible prefix·BSDF)
         radiance = np.where((beta * pdf[:, None] > FIREFLY_BETA_PDF) & valid[:, None], r["Li"], 0.0)
         relative = None
         if c.distribution != "radiance":
@@ -968,7 +967,7 @@ class PPG(Guide):
                 weight[ok])
 
     def _target(self, r, radiance, fcos, relative, pdf):
-        """The value whose integral the tree learns, before the division by p (spec §6.3, §12.1)."""
+        """The value whose integral the tree learns, before the division by p."""
         if self.config.distribution == "radiance":
             return radiance.mean(axis=1)
         # MIS compensation m = p_g/p, skipped before the first build and in guide holes
@@ -1107,7 +1106,7 @@ class PPG(Guide):
 
 @dataclass(frozen=True)
 class VAPGConfig(PPGConfig):
-    """vapg = PPG with the variance-aware ``full`` target (Rath et al. 2020's recommendation, spec §12)."""
+    """vapg = PPG with the variance-aware ``full`` target (Rath et al. 2020's recommendation)."""
     distribution: str = "full"
 
 

@@ -9,7 +9,7 @@ spread between passes (so correlation inside a pass is accounted for), and compa
 
 Pass criteria: |z| < Z_MEAN for the three image-mean channels, and at most BLOCK_FRACTION of the block
 channels with |z| > 3 (a Gaussian would give 0.27 %; path-tracing noise is heavy-tailed, so we allow
-a few per cent, as tracer.md §2 measured for native itself). Fixed seeds make every run identical.
+a few per cent, as measured for native itself). Fixed seeds make every run identical.
 """
 from __future__ import annotations
 

@@ -28,7 +28,7 @@ mi = init()
 SMALL = {"grid_levels": 4}
 
 
-# ---- batching (spec §14, §10) ------------------------------------------------------------------------
+# ---- batching ------------------------------------------------------------------------
 def test_batch_plans_match_the_spec():
     B, MIN = 393216, 65536
     assert df.batch_plan(50_000, B, MIN, 5) == []
@@ -42,7 +42,7 @@ def test_batch_plans_match_the_spec():
     assert df.batch_plan(65536, int(B * s), int(MIN * s), 5) == [6912, 6912, 6912, 6912, 6912]
 
 
-# ---- NRC target rewrite on hand-built records (spec §11, §18.9) --------------------------------------------
+# ---- NRC target rewrite on hand-built records --------------------------------------------
 def test_rewrite_targets_replace_normalise_and_safeguards():
     t = lambda *rows: torch.tensor(rows, dtype=torch.float32)  # noqa: E731
     f = t([0.5, 0.5, 0.5], [0.2, 0.4, 0.6], [1.0, 1.0, 1.0], [0.3, 0.3, 0.3])

@@ -1,4 +1,4 @@
-"""DF-N / DF-L numerical core (methods/df_core.py, spec df.md §3-6, §10, §12, §13, §18)."""
+"""DF-N / DF-L numerical core (methods/df_core.py)."""
 from __future__ import annotations
 
 import itertools
@@ -43,7 +43,7 @@ def zero_gaps(n):
     return z
 
 
-# ---- §3 mapping -----------------------------------------------------------------------------------------
+# ---- mapping -----------------------------------------------------------------------------------------
 def test_mapping_round_trips_and_poles():
     g = torch.Generator().manual_seed(0)
     d = torch.randn(100000, 3, generator=g)
@@ -84,7 +84,7 @@ def test_equal_area_jacobian_is_four_pi():
     assert torch.allclose((d * d).mean(0), torch.full((3,), 1 / 3), atol=5e-3)
 
 
-# ---- §4 1-D densities -------------------------------------------------------------------------------------
+# ---- 1-D densities -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("n", [16, 32])
 def test_pdf_integrates_to_one(mode, n):
@@ -121,7 +121,7 @@ def test_linear_has_flat_half_bins_and_nearest_is_piecewise_constant():
     assert torch.equal(df.pdf_1d(P.expand(1000, -1), t, "nearest"), ref)
 
 
-# ---- §5 sampling -----------------------------------------------------------------------------------------
+# ---- sampling -----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("mode", MODES)
 def test_inversion_hits_the_cdf(mode):
     n = 32
@@ -307,7 +307,7 @@ def test_guide_vertex_bsdf_lanes_use_the_bsdf_u(mode):
         assert torch.allclose(q_l, df.guide_pdf(net, pos, wi, aux, wo_l, mode), rtol=1e-5)
 
 
-# ---- §6, §10 encodings -----------------------------------------------------------------------------------
+# ---- encodings -----------------------------------------------------------------------------------
 def test_dense_grid_geometry():
     g = df.DenseGrid()
     assert g.resolutions == [8, 12, 16, 23, 32, 44, 62, 87]
@@ -476,7 +476,7 @@ def test_network_input_widths_and_padding():
     assert w.abs().max() <= math.sqrt(6 / (112 + 64)) and w.abs().max() > 0.8 * math.sqrt(6 / (112 + 64))
 
 
-# ---- §12 loss --------------------------------------------------------------------------------------------
+# ---- loss --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("mode", MODES)
 def test_loss_gradient_matches_finite_differences(mode):
     g = torch.Generator().manual_seed(11)
@@ -593,7 +593,7 @@ def test_nrc_trainer_fits_a_fixed_target():
     assert tr.optimizer.param_groups[0]["l2"] == 1e-6 and tr.optimizer.param_groups[0]["eps"] == 1e-8
 
 
-# ---- §13 optimizer and EMA -------------------------------------------------------------------------------
+# ---- optimizer and EMA -------------------------------------------------------------------------------
 def adam_reference(w, g, m, v, t, lr, b1, b2, eps, l2=0.0):
     g = g + l2 * w
     m = b1 * m + (1 - b1) * g

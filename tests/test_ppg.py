@@ -95,7 +95,7 @@ def test_bad_records_are_rejected_counted_and_never_reach_the_tree():
 
 
 def test_enormous_radiance_is_kept_and_the_beta_p_test_drops_fireflies():
-    """spec §6.2: L_c = acc_c/β_c only where β_c·p > 1e-4; enormous finite values are splatted as they are."""
+    """L_c = acc_c/β_c only where β_c·p > 1e-4; enormous finite values are splatted as they are."""
     s, _ = scenes.load("cornell-box", 8, 8)
     for distribution in ("radiance", "full"):
         guide = ppg.PPG(distribution=distribution, directional_filter="nearest", spatial_filter="nearest")

@@ -1,4 +1,4 @@
-"""PPG's NEE kickstart mode (spec §9): NEE switched per pass, light-sample records at weight 0.5."""
+"""PPG's NEE kickstart mode: NEE switched per pass, light-sample records at weight 0.5."""
 from __future__ import annotations
 
 import numpy as np
