@@ -253,7 +253,8 @@ class DTreeForest:
 
     def splat(self, tree: np.ndarray, uv: np.ndarray, value: np.ndarray, weight: np.ndarray,
               directional: str = "nearest") -> dict:
-        """Add value·weight to the trees ``tree`` at ``uv`` through the directional filter (``nearest`` leaf cell or ``box``); W += weight. Non-finite or non-positive weights are dropped;
+        """Add value·weight to the trees ``tree`` at ``uv`` through the directional filter
+        (``nearest`` leaf cell or ``box``); W += weight. Non-finite or non-positive weights are dropped;
         a record with value <= 0 still counts toward W. Returns counts."""
         ok_w = np.isfinite(weight) & (weight > 0)
         self.weight += np.bincount(tree[ok_w], weights=weight[ok_w], minlength=self.n_trees)

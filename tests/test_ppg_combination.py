@@ -30,7 +30,8 @@ def test_combination_weights():
     assert ppg.combination_weights(groups, "all") is None
     assert ppg.combination_weights(groups, "discard") == [0, 0, 0, 0, 1]
     sigma2 = np.array([ppg.iteration_variance(g) for g in groups])
-    assert np.allclose(sigma2, [1.0, 4.0, 1.0, 2.0, 0.5], rtol=0.35)        # per-sample variance, as     w = np.array(ppg.combination_weights(groups, "inversevar"))
+    assert np.allclose(sigma2, [1.0, 4.0, 1.0, 2.0, 0.5], rtol=0.35)        # per-sample variance, as PPG's code estimates it
+    w = np.array(ppg.combination_weights(groups, "inversevar"))
     n = np.array([g.spp for g in groups])
     assert w[0] == 0 and np.isclose(w.sum(), 1)                                  # only the last 4 iterations
     assert np.allclose(w[1:], (n / sigma2)[1:] / (n / sigma2)[1:].sum())
