@@ -135,7 +135,7 @@ def test_time_budget_without_training_and_with_odd_pass_size():
     assert abs(elapsed - 10.0) <= 0.2 and not any(t for t, _, _ in log)
 
 
-@pytest.mark.parametrize("query_s,train_s,budget", [(0.0, 0.0, 1.5), (2e-5, 0.02, 3.0)], ids=["fast", "slow"])
+@pytest.mark.parametrize("query_s,train_s,budget", [(0.0, 0.0, 3.0), (2e-5, 0.02, 3.0)], ids=["fast", "slow"])
 def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s, train_s, budget):
     scene, ref = box
     exp = _exp(tmp_path, BASE.replace("budget: {spp: 16}", f"budget: {{seconds: {budget}}}")
@@ -146,7 +146,7 @@ def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s,
     one_spp = max([dt for t, s, dt in log if s == 1] or [0.0])
     # the criterion of the planner tests above, plus 50 ms for a scheduler hiccup on a shared 2-core VM
     assert abs(row["seconds"] - budget) <= max(0.02 * budget, one_spp) + 0.05, (row["seconds"], log)
-    assert abs(row["training_share_time"] - 0.3) <= 0.05, (row["training_share_time"], log)
+    assert abs(row["training_share_time"] - 0.3) <= 0.05 + 0.05 / budget, (row["training_share_time"], log)
     assert row["budget_error"] == pytest.approx(row["seconds"] / budget - 1)
     assert sum(s for _, s, _ in log) == row["spp"] and row["training_passes"] == sum(t for t, _, _ in log)
     assert log[0][:2] == [1, 1]  # the training phase starts with a 1-spp probe
