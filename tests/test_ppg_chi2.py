@@ -4,6 +4,7 @@ pdf(sample) equals the pdf returned with the sample."""
 from __future__ import annotations
 
 import functools
+import zlib
 
 import numpy as np
 import pytest
@@ -49,7 +50,9 @@ def trained_guide(target, distribution, passes=3, n=100_000):
     """One S-tree leaf (huge threshold), D-trees at most 6 deep so cells align with the χ² bins."""
     guide = ppg.PPG(spatial_threshold=1e12, max_depth=6, distribution=distribution, spatial_filter="nearest")
     guide.prepare(UnitCubeScene())
-    rng = np.random.default_rng(hash(target) % 2 ** 32)
+    # zlib.crc32, not hash(): str hashes are salted per process, which made this test's training data
+    # (and so its outcome) change from run to run
+    rng = np.random.default_rng(zlib.crc32(target.encode()))
     for _ in range(passes):
         d = rng.normal(size=(n, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -76,7 +79,10 @@ def test_trained_guide_passes_chi2_on_the_sphere(target, distribution):
     def pdf(wo):
         return guide.pdf(_query(dr.width(wo)), wo, mi.Bool(True))
 
-    assert_sphere_sampler(sample, pdf, label=f"{target}/{distribution}", res=64, ires=4)
+    # 4M samples, not 1M: these targets put ~99% of the mass in a few cells, so most of the 2048 bins
+    # expect a handful of samples and at 1M the χ² statistic ran high for an exact sampler (p-values
+    # over 20 trainings averaged 0.24 instead of 0.5; at 10M they looked uniform)
+    assert_sphere_sampler(sample, pdf, label=f"{target}/{distribution}", res=64, ires=4, sample_count=4_000_000)
     # the guide learned the target: its pdf is highest where the radiance (or its sqrt) peaks
     d = np.array(ppg.square_to_dir_np(np.random.default_rng(0).random((20000, 2))))
     p = np.array(pdf(mi.Vector3f(d.T.astype(np.float32))))
