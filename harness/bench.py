@@ -16,6 +16,8 @@ import time
 import drjit as dr
 import numpy as np
 
+from harness.runner import learn_from_pass
+
 
 def _timed(fn):
     dr.sync_thread()
@@ -121,8 +123,7 @@ def bench_method(args) -> int:
         res = tracer.render_pass(args.spp, 100 + i, collect=True)
         records = res.records
         t0 = time.perf_counter()
-        guide.observe_pass(res.image, res.spp)
-        guide.update(records)
+        learn_from_pass(guide, res)
         updates.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     guide.end_training()
@@ -151,7 +152,7 @@ def bench_method(args) -> int:
     result = {"method": args.method, "scene": desc["name"], "train_passes": args.train_passes,
               "update_ms_median": round(1e3 * statistics.median(updates), 2), "update_ms_max": round(1e3 * max(updates), 2),
               "host_state_mb": round(host_bytes / 2 ** 20, 3), "rows": rows,
-              "state": guide.summary() if hasattr(guide, "summary") else {}}
+              "state": guide.summary()}
     print(f"{args.method} on {desc['name']} after {args.train_passes} training passes of {args.spp} spp: "
           f"update median {result['update_ms_median']} ms (max {result['update_ms_max']} ms), host state "
           f"{result['host_state_mb']} MB")
@@ -195,22 +196,24 @@ def bench_df(args) -> int:
     for i in range(args.train_passes):
         res = tracer.render_pass(args.spp, 100 + i, collect=True)
         t0 = time.perf_counter()
-        stats = guide.update(res.records)
+        learned = learn_from_pass(guide, res)
         dt = time.perf_counter() - t0
         record_bytes = max(record_bytes, sum(a.nbytes for a in res.records.numpy().values()))
         parts["raytrace"] += res.stats["seconds"] - res.stats["guide_seconds"]
         parts["method_inference"] += res.stats["guide_seconds"]
-        parts["cache_training"] += stats.get("cache_train_seconds", 0.0)
-        parts["cache_inference"] += stats.get("cache_query_seconds", 0.0)
-        parts["method_training"] += dt - stats.get("cache_seconds", 0.0)
+        parts["cache_training"] += learned.cache_train_seconds
+        parts["cache_inference"] += learned.cache_query_seconds
+        parts["method_training"] += dt - learned.cache_seconds
+    memory_training = guide.memory()
     frozen = guide.end_training()
+    memory_guiding = guide.memory()
     lanes = w * h * args.spp
     memory = {"training": {"tracer": lanes * BYTES_PER_PATH["wavefront"] + record_bytes,
-                           "method": frozen["memory_training"]["method_inference"] + frozen["memory_training"]["method_training"],
-                           "cache": frozen["memory_training"]["cache"]},
+                           "method": memory_training["method_inference"] + memory_training["method_training"],
+                           "cache": memory_training["cache"]},
               "guiding": {"tracer": lanes * BYTES_PER_PATH["wavefront"],
-                          "method": frozen["memory_guiding"]["method_inference"] + frozen["memory_guiding"]["method_training"],
-                          "cache": frozen["memory_guiding"]["cache"]}}
+                          "method": memory_guiding["method_inference"] + memory_guiding["method_training"],
+                          "cache": memory_guiding["cache"]}}
     pt = Tracer(scene, TracerConfig())
     pt.render_pass(args.spp, 1)
     tracer.render_pass(args.spp, 1)
@@ -224,8 +227,7 @@ def bench_df(args) -> int:
               "train_passes": args.train_passes, "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
               "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
               "guiding_pass_seconds_median": statistics.median(t_df), "pt_pass_seconds_median": statistics.median(t_pt),
-              "guiding_cost_vs_pt_median": statistics.median(ratios), "stats": {k: v for k, v in frozen.items()
-                                                                              if not k.startswith("memory")}}
+              "guiding_cost_vs_pt_median": statistics.median(ratios), "stats": frozen}
     print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}")
     print("Table 2 (ms per call): | batch | method inference | guide sample+pdf | method fwd | method bwd | "
           "method train step | cache inference | cache fwd | cache bwd | cache train step | µs/query (inference) |")

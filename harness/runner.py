@@ -23,7 +23,7 @@ pass (if it trains) and one render pass at the cell's settings (and at 1 spp und
 whose last passes may be that small), which compiles (or loads from Dr.Jit's
 disk cache) every kernel the run will use; then a fresh instance is timed. Time is split into tracing,
 guide inference (host guides; a guide fused into the Dr.Jit kernels is part of tracing), guide training
-and cache training (``cache_seconds`` reported by ``update``). Snapshot metrics are computed outside
+and cache training (``UpdateResult.cache_seconds``). Snapshot metrics are computed outside
 the timed regions. Peak memory is the process's peak RSS during the cell (Linux ``VmHWM``, reset per cell).
 
 **Store**: ``results/<experiment>/cells/<key>.json``, one file per finished cell written atomically,
@@ -203,21 +203,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     spp_pass = exp.spp_per_pass
     timed_budget = exp.budget_kind == "seconds"
 
-    # ---- warm-up: compile every kernel of the run, identically for every method ---------------------
-    # A time budget shrinks passes down to 1 spp; below 4 spp the film block is not coalesced, which is
-    # another kernel, so that size is compiled here too.
-    warm_sizes = [spp_pass] + ([1] if timed_budget and spp_pass >= 4 else [])
-    _, warm = _new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(WARMUP_SEED))
-    for i, size in enumerate(warm_sizes):
-        if warm.guide.needs_training:
-            res = warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True, moments=warm.guide.image_moments)
-            warm.guide.observe_pass(res.image, res.spp)
-            warm.guide.update(res.records)
-    if warm.guide.needs_training:
-        warm.guide.end_training()
-    for i, size in enumerate(warm_sizes):
-        warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
-    del warm
+    _warm_up(scene, tracer_cfg, spec.method, overrides, spp_pass, timed_budget)
 
     mseed, tracer = _new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(seed))
     guide = tracer.guide
@@ -261,14 +247,13 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             start = clock.elapsed
             res = tracer.render_pass(pass_spp, pass_seed(seed, n_pass), collect=training, moments=guide.image_moments)
             t["inference"] += res.stats.get("guide_seconds", 0.0)
-            stats = {}
+            learned = None
             if training:
                 t_up = time.perf_counter()
-                guide.observe_pass(res.image, res.spp)
-                stats = guide.update(res.records) or {}
+                learned = learn_from_pass(guide, res)
                 dt = time.perf_counter() - t_up
-                t["cache"] += float(stats.get("cache_seconds", 0.0))
-                t["training"] += dt - float(stats.get("cache_seconds", 0.0))
+                t["cache"] += learned.cache_seconds
+                t["training"] += dt - learned.cache_seconds
                 for k, v in (res.records.counts if res.records else {}).items():
                     dropped[k] = dropped.get(k, 0) + int(v)
         pass_seconds = clock.elapsed - start
@@ -281,8 +266,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             t["training_phase"] += pass_seconds
         image = res.image.astype(np.float64) * res.spp
         total = image if total is None else total + image
-        _add_to_group(groups, stats.get("image_group", "training") if training else "render", image, res.spp,
-                      res.moments)
+        _add_to_group(groups, learned.image_group if training else "render", image, res.spp, res.moments)
         spp += res.spp
         n_pass += 1
         n_bad += res.stats["n_nonfinite"]
@@ -320,6 +304,32 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
                                                                           image_weights(guide, groups, spp))]),
            "effective": json.dumps(tracer.effective(), sort_keys=True), "method_config": json.dumps(overrides, sort_keys=True)}
     return row, conv, final
+
+
+def learn_from_pass(guide, res):
+    """The training step of the lifecycle, the same everywhere (runs, warm-up, benchmarks): the guide
+    sees the pass's image, then learns from its records. Returns the guide's UpdateResult."""
+    from methods.base import UpdateResult
+    guide.observe_pass(res.image, res.spp)
+    learned = guide.update(res.records)
+    if not isinstance(learned, UpdateResult):
+        raise TypeError(f"{guide.name}.update returned {type(learned).__name__}, not methods.base.UpdateResult")
+    return learned
+
+
+def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> None:
+    """Compile every kernel of the run, identically for every method, on an instance that is thrown
+    away: training passes, the freeze, render passes. A time budget shrinks passes down to 1 spp;
+    below 4 spp the film block is not coalesced, which is another kernel, so that size is compiled too."""
+    sizes = [spp_pass] + ([1] if timed_budget and spp_pass >= 4 else [])
+    _, warm = _new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
+    if warm.guide.needs_training:
+        for i, size in enumerate(sizes):
+            learn_from_pass(warm.guide, warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True,
+                                                         moments=warm.guide.image_moments))
+        warm.guide.end_training()
+    for i, size in enumerate(sizes):
+        warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
 
 
 def _new_tracer(scene, tracer_cfg, method: str, overrides: dict, seed: int):

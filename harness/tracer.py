@@ -499,9 +499,8 @@ class Tracer:
 
     def _guide_vertex(self, query, u2, wo_bsdf, wo_em, guided, evaluated, pick=None) -> GuideVertex:
         """Ask the guide; host guides get an evaluated, compacted batch of the lanes that need it."""
-        extra = {} if pick is None else {"pick": pick}
         if not self.guide.host:
-            return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided, **extra)
+            return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided, pick=pick)
         # Evaluate the first half of the bounce once, so the second kernel reads it instead of
         # recomputing the intersection (one intersection per vertex, not two).
         dr.eval(query, u2, wo_bsdf, wo_em, guided, pick, *evaluated)
@@ -526,8 +525,8 @@ class Tracer:
         take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
         q = Query(p=take(query.p), n=take(query.n), wi=take(query.wi),
                   roughness=None if query.roughness is None else take(query.roughness))
-        extra = {} if pick is None else {"pick": take(pick)}
-        g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m), **extra)
+        g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m),
+                              pick=None if pick is None else take(pick))
         for name in ("alpha", "wo", "pdf_wo", "pdf_bsdf", "pdf_nee"):
             value = getattr(g, name)
             target = getattr(out, name)

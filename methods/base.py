@@ -7,8 +7,9 @@ vertex, Mitsuba's convention) and asks, in one call (:meth:`Guide.vertex`), for
 * ``alpha``: the probability of sampling the BSDF instead of the guide (the one-sample mixture
   ``alpha * p_bsdf + (1 - alpha) * p_guide`` lives in the tracer, never in a method);
 * a guide direction ``wo`` drawn from the 2D sample ``u2`` and its pdf;
-* the guide pdf at the BSDF-sampled direction and at the NEE direction (both needed for MIS with the
-  mixture pdf, pitfalls B3).
+* the guide pdf at the BSDF-sampled direction and at the NEE direction: MIS must weigh the emitter
+  hit and the light sample with the *mixture* pdf, or the estimator is biased wherever the guide and
+  the BSDF disagree.
 
 All pdfs are solid-angle densities on the full sphere in world space. After a training pass the tracer
 calls :meth:`Guide.update` with :class:`Records`, carrying only the fields named in
@@ -164,9 +165,40 @@ def make_config(config_cls, overrides: dict | None = None):
     return config_cls(**overrides)
 
 
+@dataclass
+class UpdateResult:
+    """What :meth:`Guide.update` reports about one training pass.
+
+    ``image_group`` files the pass's image under that key for :meth:`Guide.combine_images` (PPG: its
+    iteration); time a guide spends on an auxiliary cache (DF's radiance cache) is reported apart from
+    the method's own training, so tables can show it as its own column; ``stats`` are numbers to log."""
+    image_group: Any = "training"
+    cache_train_seconds: float = 0.0
+    cache_query_seconds: float = 0.0
+    stats: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def cache_seconds(self) -> float:
+        return self.cache_train_seconds + self.cache_query_seconds
+
+
 class Guide:
-    """Base class of all guiding methods; see the module docstring for the contract."""
+    """Base class of all guiding methods; see the module docstring for the contract.
+
+    **Required core** (what pbrt or Open PGL ask of a guiding distribution): :meth:`bsdf_fraction`
+    (the probability of sampling the BSDF), :meth:`sample` and :meth:`pdf`. :meth:`vertex` is the
+    batched fast path the tracer calls; its default is built from the three, and a method overrides it
+    when one evaluation can answer everything (a host network).
+
+    **Training protocol** (optional, declared by a non-empty ``record_fields``): per pass the runner
+    calls :meth:`pass_nee` before rendering, then :meth:`observe_pass` with the image and
+    :meth:`update` with the records; :meth:`end_training` once, after which the guide is frozen;
+    :meth:`combine_images` weighs the passes in the final image. :meth:`summary` and :meth:`memory`
+    describe the guide's state for benchmarks. Every hook has a default here, so the harness never
+    probes for one.
+    """
     Config: ClassVar[type] = GuideConfig
+    #: registry name; :func:`methods.create` sets it per instance, so a variant reports its own name
     name: ClassVar[str] = "guide"
     #: True for a guide that never samples (PT): the tracer then skips every guide computation and
     #: draws no strategy-selection sample, so PT consumes random numbers exactly like Mitsuba's ``path``.
@@ -178,6 +210,8 @@ class Guide:
     #: BSDF inputs in the query (roughness): "none", "optional" (skipped on diffuse-only scenes, the
     #: choice is recorded with the results) or "required".
     product_inputs: ClassVar[str] = "none"
+    #: True: the runner asks the tracer for per-pixel sample moments of every pass (ImageGroup.moments).
+    image_moments: ClassVar[bool] = False
 
     def __init__(self, config=None, **overrides):
         if config is None:
@@ -189,54 +223,18 @@ class Guide:
         if unknown:
             raise ConfigError(f"{type(self).__name__} asks for unknown record fields {sorted(unknown)}")
 
-    # ---- called by the tracer ------------------------------------------------------------------
+    @property
+    def needs_training(self) -> bool:
+        return bool(self.record_fields)
+
+    # ---- setup -------------------------------------------------------------------------------------
     def prepare(self, scene, analysis=None) -> None:
         """Called once before the first pass with the scene and its ``harness.analysis.SceneReport``
         (bounds, lobes, emitters), e.g. to set up a spatial structure over the scene bounds."""
 
-    #: A constant BSDF-selection probability, or None when it varies per query. When set, the tracer
-    #: chooses the strategy *before* calling :meth:`vertex` and passes ``pick`` (True: the guide's
-    #: direction will be used); the guide then needs ``pdf_wo`` only on picked lanes and ``pdf_bsdf``
-    #: only on the others, which lets a conditional model run once per lane (DF's φ-network).
-    @property
-    def fixed_bsdf_fraction(self):
-        return None
-
-    def pass_nee(self):
-        """None (the tracer's ``nee`` setting holds), or True/False: NEE for the coming pass (PPG's
-        kickstart turns it on only while little has been learned). Asked before every pass."""
-        return None
-
-    def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
-        """All guide quantities of one vertex batch. The default composes the three methods below;
-        a host guide overrides it to answer with one batched model evaluation."""
-        wo, pdf_wo = self.sample(query, u2, active)
-        return GuideVertex(alpha=self.bsdf_fraction(query, active), wo=wo, pdf_wo=pdf_wo,
-                           pdf_bsdf=self.pdf(query, wo_bsdf, active), pdf_nee=self.pdf(query, wo_nee, active))
-
-    def update(self, records: Records) -> dict:
-        """Learn from one training pass; returns statistics to log (may be empty). An ``image_group``
-        entry files the pass under that key for :meth:`combine_images` (e.g. its iteration)."""
-        return {}
-
-    def observe_pass(self, image, spp) -> None:
-        """Called by the runner with every training pass's developed (H, W, 3) image, before
-        :meth:`update` gets its records (warm-up included), e.g. for a pixel estimate (VAPG)."""
-
-    #: True: the runner asks the tracer for per-pixel sample moments of every pass (ImageGroup.moments).
-    image_moments: ClassVar[bool] = False
-
-    def combine_images(self, groups: list) -> list | None:
-        """Weights of the :class:`ImageGroup` s (training groups in order, render passes last) in the
-        final image and at checkpoints; None (the default) is the equal-weight average of all passes."""
-        return None
-
-    def end_training(self) -> dict:
-        """Called once when the schedule stops training; the guide is frozen afterwards."""
-        return {}
-
-    # ---- what a method implements ---------------------------------------------------------------
+    # ---- required core -----------------------------------------------------------------------------
     def bsdf_fraction(self, query: Query, active):
+        """Probability of sampling the BSDF instead of the guide, per lane (mi.Float, or a constant)."""
         raise NotImplementedError
 
     def sample(self, query: Query, u2, active):
@@ -247,6 +245,52 @@ class Guide:
         """Solid-angle pdf of the guide at world-space direction ``wo``."""
         raise NotImplementedError
 
+    # ---- batched fast path -------------------------------------------------------------------------
+    #: A constant BSDF-selection probability, or None when it varies per query. When set, the tracer
+    #: chooses the strategy *before* calling :meth:`vertex` and passes ``pick`` (True: the guide's
+    #: direction will be used); the guide then needs ``pdf_wo`` only on picked lanes and ``pdf_bsdf``
+    #: only on the others, which lets a conditional model run once per lane (DF's φ-network).
     @property
-    def needs_training(self) -> bool:
-        return bool(self.record_fields)
+    def fixed_bsdf_fraction(self):
+        return None
+
+    def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
+        """All guide quantities of one vertex batch. ``pick`` (only with a ``fixed_bsdf_fraction``) is
+        a hint a guide may ignore: answering every lane in full is always correct. The default composes
+        the three core methods."""
+        wo, pdf_wo = self.sample(query, u2, active)
+        return GuideVertex(alpha=self.bsdf_fraction(query, active), wo=wo, pdf_wo=pdf_wo,
+                           pdf_bsdf=self.pdf(query, wo_bsdf, active), pdf_nee=self.pdf(query, wo_nee, active))
+
+    # ---- training protocol -------------------------------------------------------------------------
+    def pass_nee(self):
+        """None (the tracer's ``nee`` setting holds), or True/False: NEE for the coming pass (PPG's
+        kickstart turns it on only while little has been learned). Asked before every pass."""
+        return None
+
+    def observe_pass(self, image, spp) -> None:
+        """Called with every training pass's developed (H, W, 3) image, before :meth:`update` gets its
+        records (warm-up included), e.g. for a pixel estimate (VAPG)."""
+
+    def update(self, records: Records) -> UpdateResult:
+        """Learn from one training pass."""
+        return UpdateResult()
+
+    def combine_images(self, groups: list) -> list | None:
+        """Weights of the :class:`ImageGroup` s (training groups in order, render passes last) in the
+        final image and at checkpoints; None (the default) is the equal-weight average of all passes."""
+        return None
+
+    def end_training(self) -> dict:
+        """Called once when the schedule stops training; the guide is frozen afterwards. Returns
+        statistics to log."""
+        return {}
+
+    # ---- state, for benchmarks ---------------------------------------------------------------------
+    def summary(self) -> dict:
+        """Sizes and counters of the guide's state (tree nodes, build times, ...)."""
+        return {}
+
+    def memory(self) -> dict:
+        """Bytes the guide holds, by part (e.g. ``method_inference``, ``method_training``, ``cache``)."""
+        return {}

@@ -1,6 +1,5 @@
 """DF-N and DF-L: *Neural Path Guiding with Distribution Factorization* (Figueiredo, He, Kalantari,
-EGSR 2025), with its neural radiance cache (NRC), following the team spec ``shared/specs/df.md``;
-registry names ``df-n`` (nearest interpolation), ``df-l`` (linear) and ``df-l-nc`` (linear, no cache).
+EGSR 2025), with its neural radiance cache (NRC); registry names ``df-n`` (nearest interpolation), ``df-l`` (linear) and ``df-l-nc`` (linear, no cache).
 
 The guide factorises the world-space directional density on DF's equal-area square
 (``u = (1 - z)/2``, ``v = phi/(2 pi)``, ``pdf_omega = p(u, v)/(4 pi)``) into a marginal over u (16
@@ -59,7 +58,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from methods.base import ConfigError, Guide, GuideConfig, GuideVertex, NEXT_VERTEX_FIELDS
+from methods.base import NEXT_VERTEX_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, UpdateResult
 
 INTERPOLATIONS = ("linear", "nearest")
 POSITION_ENCODINGS = ("dense_grid",)
@@ -181,12 +180,7 @@ class DistributionFactorization(Guide):
     record_fields = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "bounce", "sample_index", "roughness",
                                "albedo_diffuse", "albedo_specular", "Ls_nee"}) | NEXT_VERTEX_FIELDS
 
-    #: registry-independent defaults of a variant (DF-N: nearest interpolation)
-    variant_defaults: dict = {}
-
     def __init__(self, config=None, **overrides):
-        if config is None:
-            overrides = {**self.variant_defaults, **overrides}
         super().__init__(config, **overrides)
         self.torch = _torch()
         from methods import df_core
@@ -270,10 +264,7 @@ class DistributionFactorization(Guide):
         torch, core, mode = self.torch, self.core, self.config.interpolation
         m = dr.width(u2)
         with torch.inference_mode():
-            pos = self._position(self._vec(query.p))
-            wi = self._vec(query.wi)
-            aux = self._aux(self._vec(query.n),
-                            None if query.roughness is None else query.roughness.torch().to(self.device))
+            pos, wi, aux = self._query_inputs(query)
             xi_u, xi_v = u2.x.torch().to(self.device), u2.y.torch().to(self.device)
             # strategy chosen first (pick): one φ pass at the u that will be used, the guide's own
             # sample or the BSDF sample's, and one more at the light direction
@@ -284,17 +275,34 @@ class DistributionFactorization(Guide):
             pdf_bsdf = pdf_wo
             if pick is None:  # no strategy choice given: the pdf at the BSDF direction too
                 pdf_bsdf = core.guide_pdf(self.inference, pos, wi, aux, wo_b, mode)
-        to_mi = lambda x: mi.Float(x.float().contiguous().cpu().clone())  # noqa: E731 (own buffers)
+        f = self._to_mi
         return GuideVertex(alpha=dr.full(mi.Float, self.fixed_bsdf_fraction, m),
-                           wo=mi.Vector3f(to_mi(wo[:, 0]), to_mi(wo[:, 1]), to_mi(wo[:, 2])),
-                           pdf_wo=to_mi(pdf_wo), pdf_bsdf=to_mi(pdf_bsdf), pdf_nee=to_mi(pdf_nee))
+                           wo=mi.Vector3f(f(wo[:, 0]), f(wo[:, 1]), f(wo[:, 2])),
+                           pdf_wo=f(pdf_wo), pdf_bsdf=f(pdf_bsdf), pdf_nee=f(pdf_nee))
+
+    def _query_inputs(self, query):
+        """(pos, wi, aux) tensors of a Dr.Jit query."""
+        return (self._position(self._vec(query.p)), self._vec(query.wi),
+                self._aux(self._vec(query.n), None if query.roughness is None else query.roughness.torch().to(self.device)))
+
+    @staticmethod
+    def _to_mi(x):
+        import mitsuba as mi
+        return mi.Float(x.float().contiguous().cpu().clone())  # own buffers: torch may reuse its own
 
     def sample(self, query, u2, active):
-        g = self.vertex(query, u2, query.wi, query.wi, active)
-        return g.wo, g.pdf_wo
+        import mitsuba as mi
+        with self.torch.inference_mode():
+            wo, pdf, _, _ = self.core.guide_sample(self.inference, *self._query_inputs(query),
+                                                   u2.x.torch().to(self.device), u2.y.torch().to(self.device),
+                                                   self.config.interpolation)
+        f = self._to_mi
+        return mi.Vector3f(f(wo[:, 0]), f(wo[:, 1]), f(wo[:, 2])), f(pdf)
 
     def pdf(self, query, wo, active):
-        return self.vertex(query, dr_zeros_2d(query), wo, wo, active).pdf_bsdf
+        with self.torch.inference_mode():
+            q = self.core.guide_pdf(self.inference, *self._query_inputs(query), self._vec(wo), self.config.interpolation)
+        return self._to_mi(q)
 
     def bsdf_fraction(self, query, active):
         return self.fixed_bsdf_fraction
@@ -327,15 +335,16 @@ class DistributionFactorization(Guide):
         if batch is None:
             self.stats["skipped_passes"] += 1
             print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
-            return {"cache_seconds": 0.0}
+            return UpdateResult(stats={"skipped": 1})
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         if self.nrc is not None:
             F = self._nrc_targets(batch, spp)
         else:
             F = (batch["bsdf_cos"] * batch["Li"]).mean(dim=1)
         self._df_steps(batch, F, spp)
-        return {"cache_seconds": self.timing["cache_train_seconds"] + self.timing["cache_query_seconds"],
-                **self.timing, "loss": self.last_loss, "df_steps": self.stats["df_steps"]}
+        return UpdateResult(cache_train_seconds=self.timing["cache_train_seconds"],
+                            cache_query_seconds=self.timing["cache_query_seconds"],
+                            stats={"loss": self.last_loss, "df_steps": self.stats["df_steps"]})
 
     def _select(self, records):
         """Tensors of the trainable records (vertices below max_train_depth, finite inputs, p > 0), or
@@ -437,13 +446,16 @@ class DistributionFactorization(Guide):
                 self.last_loss = float(out["loss"])
 
     def end_training(self) -> dict:
-        """Free everything only training needs (raw weights, optimizer moments, the cache)."""
-        memory = self.memory()
+        """Free everything only training needs (raw weights, optimizer moments, the cache); ``memory``
+        before and after shows what that saves."""
         self.trainer.net = None          # raw weights and their gradients
         self.trainer.optimizers = []     # Adam moments and per-row step counters
         self.nrc = None                  # the whole radiance cache
         self.inference = self.trainer.ema.module
-        return {**self.stats, "memory_training": memory, "memory_guiding": self.memory()}
+        return dict(self.stats)
+
+    def summary(self) -> dict:
+        return dict(self.stats)
 
     def memory(self) -> dict:
         """Bytes held by the guide (supplement Table 4): the EMA networks that guide, the training
@@ -485,19 +497,3 @@ class DistributionFactorization(Guide):
 
 def _tensor_bytes(tensors) -> int:
     return int(sum(t.numel() * t.element_size() for t in tensors))
-
-
-def dr_zeros_2d(query):
-    import drjit as dr
-    import mitsuba as mi
-    return dr.zeros(mi.Point2f, dr.width(query.p))
-
-
-class DFN(DistributionFactorization):
-    name = "df-n"
-    variant_defaults = {"interpolation": "nearest"}
-
-
-class DFLNoCache(DistributionFactorization):
-    name = "df-l-nc"
-    variant_defaults = {"radiance_cache": False}

@@ -1,5 +1,5 @@
 """PPG: Practical Path Guiding (Müller, Gross, Novák, EGSR 2017) and variance-aware PPG (Rath et al.
-2020), following the team spec ``shared/specs/ppg.md``; registry names ``ppg`` and ``vapg``.
+2020); registry names ``ppg`` and ``vapg`` (PPG with ``distribution: full``).
 
 The SD-tree: a spatial binary tree over the scene's bounding cube (:class:`STree`) whose leaves own
 directional quadtrees (D-trees), all held in one flat *forest* (:class:`DTreeForest`, shared NumPy
@@ -19,7 +19,7 @@ Options (:class:`PPGConfig`):
   port's choice; the VAR code uses the last iteration only) and is refreshed after every iteration.
 * vapg ablations (defaults = the spec): ``estimate_floor`` (1e-3), ``estimate_filter`` (``box`` | ``none``),
   ``estimate_frames`` (``all`` | ``last``: the VAR code's last iteration), ``estimate_image`` (an EXR as
-  I_px, an oracle), ``sqrt_build`` and ``mis_compensation`` (on); see :class:`VAPG` for what they showed.
+  I_px, an oracle), ``sqrt_build`` and ``mis_compensation`` (on); see "vapg" below for what they showed.
 * ``spatial_filter``: ``stochastic`` (default; jitter within the record's leaf box), ``box`` (every
   overlapped leaf gets w·Vol(B∩L)/Vol(B); the part outside the cube is lost) or ``nearest``.
 * ``directional_filter``: ``box`` (default; a square of the receiving building leaf's size, the part
@@ -67,6 +67,33 @@ Deviations from the spec, and why:
 
 Left out: the 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
 default). The optional S-tree memory cap (off by default in the spec).
+
+vapg (variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment).
+**At the budgets of this machine vapg loses to PT, and that is the method, not a bug** (measured
+Dec 2026 in the DF paper protocol: no NEE/RR, alpha = 0.3, 6 events, 256 spp, 4 spp per pass,
+door, seeds 0-2; relMSE mean ± std):
+
+* 192x108: PT 1.03 ± 0.05, PPG 0.98 ± 0.13, vapg 2.19 ± 0.67; at 1024 spp PT 0.27 ± 0.01,
+  PPG 0.23 ± 0.02, vapg 0.52 ± 0.06. More spp barely helps; more pixels (more training paths at
+  equal spp) does: PPG/PT and vapg/PT are 2.1 and 4.5 at 96x54, 0.94 and 2.1 at 192x108, 0.51
+  and 1.11 at 384x216 (2 seeds), roughly halving per 4x pixels. The DF paper's 1280x720 has 44x
+  our pixels, which puts its vapg 3.8x and PPG 9.7x better than PT within reach of this trend.
+* Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
+  and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
+  effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
+  radiance target: 17-323; ``simple``: about 20; the reference image as I_px: 1.8; a constant
+  I_px: 2.0, so the squared path prefix makes the tail, not the noise of I_px). Each D-tree is a
+  spike around one training path that 1 - alpha = 70 % of the samples follow, while paths that
+  find the light elsewhere carry up to 1/alpha per bounce: 93 % of vapg's untrimmed error sits in
+  the top 0.1 % of elements (PT: 13 %).
+* Checked and correct: the record's pixel (lane // spp, row-major), the sqrt(s·4^-d) build and
+  m = p_g/p, as the VAR code does them (tests/test_vapg_*.py).
+* Ablations at 192x108 (the ``estimate_*``, ``sqrt_build`` and ``mis_compensation`` options),
+  none of which beats PT: the reference image as I_px 2.18 ± 1.06, floor 0.1 1.65 ± 0.45,
+  unfiltered I_px 1.93 ± 0.04, the last iteration's image 2.54 ± 0.10, no m 2.30 ± 0.02, no sqrt
+  3.72 ± 0.80, render passes only 2.19 ± 0.68, alpha = 0.5 1.34 ± 0.28 (PPG 0.77 ± 0.16),
+  learned alpha 1.41 ± 0.48, ``simple`` 1.08 ± 0.32. The fixed alpha = 0.3 of the protocol hurts
+  vapg much more than PPG.
 
 Conventions: the square is the cylindrical equal-area map of the full sphere,
 ``u = (z + 1) / 2``, ``v = phi / (2 pi)``, so ``pdf_omega = pdf_square / (4 pi)``. A D-tree node has four
@@ -731,7 +758,7 @@ class SelectionAdam:
 
 
 # ---- the guide -----------------------------------------------------------------------------------------------
-from methods.base import NEE_SAMPLE_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, Records  # noqa: E402
+from methods.base import NEE_SAMPLE_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, Records, UpdateResult  # noqa: E402
 
 DISTRIBUTIONS = ("radiance", "simple", "full")
 SPATIAL_FILTERS = ("stochastic", "box", "nearest")
@@ -896,8 +923,8 @@ class PPG(Guide):
         self._spp_total += self._spp
         if self.passes_in_iteration >= 2 ** self.iteration:
             self._finish_iteration()
-        return {"iteration": self.iteration, "image_group": group,
-                "leaves": int((self.stree.child[:, 0] < 0).sum())}
+        return UpdateResult(image_group=group, stats={"iteration": self.iteration,
+                                                      "leaves": int((self.stree.child[:, 0] < 0).sum())})
 
     @staticmethod
     def _nee_records(records):
@@ -1070,7 +1097,9 @@ class PPG(Guide):
             return dr.gather(mi.Float, self._alpha, tree, active)
         return self._alpha
 
-    def vertex(self, query, u2, wo_bsdf, wo_nee, active) -> GuideVertex:
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
+        """One tree lookup serves the sample and both pdfs; PPG's α may vary per leaf, so it has no
+        ``fixed_bsdf_fraction`` and ``pick`` is never passed (accepted for the contract)."""
         import drjit as dr
         import mitsuba as mi
         st, forest = self._device
@@ -1103,42 +1132,3 @@ class PPG(Guide):
         st, forest = self._device
         tree = device_stree_lookup(mi, dr, st, query.p, active)
         return device_pdf(mi, dr, forest, tree, dir_to_square(mi, dr, wo), active)
-
-
-@dataclass(frozen=True)
-class VAPGConfig(PPGConfig):
-    """vapg = PPG with the variance-aware ``full`` target (Rath et al. 2020's recommendation)."""
-    distribution: str = "full"
-
-
-class VAPG(PPG):
-    """Variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment.
-
-    **At the budgets of this machine vapg loses to PT, and that is the method, not a bug** (measured
-    Dec 2026 in the DF paper protocol: no NEE/RR, alpha = 0.3, 6 events, 256 spp, 4 spp per pass,
-    door, seeds 0-2; relMSE mean ± std):
-
-    * 192x108: PT 1.03 ± 0.05, PPG 0.98 ± 0.13, vapg 2.19 ± 0.67; at 1024 spp PT 0.27 ± 0.01,
-      PPG 0.23 ± 0.02, vapg 0.52 ± 0.06. More spp barely helps; more pixels (more training paths at
-      equal spp) does: PPG/PT and vapg/PT are 2.1 and 4.5 at 96x54, 0.94 and 2.1 at 192x108, 0.51
-      and 1.11 at 384x216 (2 seeds), roughly halving per 4x pixels. The DF paper's 1280x720 has 44x
-      our pixels, which puts its vapg 3.8x and PPG 9.7x better than PT within reach of this trend.
-    * Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
-      and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
-      effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
-      radiance target: 17-323; ``simple``: about 20; the reference image as I_px: 1.8; a constant
-      I_px: 2.0, so the squared path prefix makes the tail, not the noise of I_px). Each D-tree is a
-      spike around one training path that 1 - alpha = 70 % of the samples follow, while paths that
-      find the light elsewhere carry up to 1/alpha per bounce: 93 % of vapg's untrimmed error sits in
-      the top 0.1 % of elements (PT: 13 %).
-    * Checked and correct: the record's pixel (lane // spp, row-major), the sqrt(s·4^-d) build and
-      m = p_g/p, as the VAR code does them (tests/test_vapg_*.py).
-    * Ablations at 192x108 (the ``estimate_*``, ``sqrt_build`` and ``mis_compensation`` options),
-      none of which beats PT: the reference image as I_px 2.18 ± 1.06, floor 0.1 1.65 ± 0.45,
-      unfiltered I_px 1.93 ± 0.04, the last iteration's image 2.54 ± 0.10, no m 2.30 ± 0.02, no sqrt
-      3.72 ± 0.80, render passes only 2.19 ± 0.68, alpha = 0.5 1.34 ± 0.28 (PPG 0.77 ± 0.16),
-      learned alpha 1.41 ± 0.48, ``simple`` 1.08 ± 0.32. The fixed alpha = 0.3 of the protocol hurts
-      vapg much more than PPG.
-    """
-    Config = VAPGConfig
-    name = "vapg"

@@ -13,7 +13,7 @@ import drjit as dr
 import numpy as np
 import mitsuba as mi
 
-from methods.base import Guide, GuideConfig, GuideVertex
+from methods.base import Guide, GuideConfig, GuideVertex, UpdateResult
 
 
 @dataclass(frozen=True)
@@ -151,13 +151,13 @@ class LearnedLobeGuide(LobeGuide):
         self.updates += 1
         r = records.numpy()
         if records.size == 0:
-            return {}
+            return UpdateResult()
         w = r["Li"].mean(axis=1) * r["bsdf_cos"].mean(axis=1) / r["pdf"]
         d = (w[:, None] * r["wo"]).sum(axis=0)
         n = float(np.linalg.norm(d))
         if n > 0 and np.isfinite(n):
             self.axis = tuple(float(x) for x in d / n)
-        return {"records": int(records.size)}
+        return UpdateResult(stats={"records": int(records.size)})
 
 
 class NoopTrainingGuide(Guide):
@@ -172,7 +172,7 @@ class NoopTrainingGuide(Guide):
 
     def update(self, records):
         self.updates += 1
-        return {"cache_seconds": 0.0}
+        return UpdateResult()
 
 
 @dataclass(frozen=True)
@@ -200,4 +200,4 @@ class SlowGuide(LobeGuide):
     def update(self, records):
         import time
         time.sleep(self.config.seconds_per_train_spp * records.spp)
-        return {}
+        return UpdateResult()

@@ -298,7 +298,7 @@ def test_end_training_frees_training_state_and_cache():
     assert before["method_training"] > 0 and before["cache"] > 0
     assert after["method_training"] == 0 and after["cache"] == 0 and g2.nrc is None
     assert after["method_inference"] == before["method_inference"]
-    assert out["memory_training"] == before
+    assert out["passes"] == 1
     img = t2.render_pass(4, 2).image                      # still renders from the EMA networks
     assert np.all(np.isfinite(img)) and img.mean() > 0
 

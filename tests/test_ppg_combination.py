@@ -12,7 +12,7 @@ from harness import config, runner, scenes
 from harness.backend import init
 from harness.tracer import Tracer, TracerConfig
 from methods import ppg
-from methods.base import ImageGroup
+from methods.base import ImageGroup, UpdateResult
 
 mi = init()
 
@@ -67,7 +67,7 @@ class GroupedNoopGuide(NoopTrainingGuide):
 
     def update(self, records):
         super().update(records)
-        return {"image_group": (self.updates - 1) // 2}
+        return UpdateResult(image_group=(self.updates - 1) // 2)
 
     def combine_images(self, groups):
         self.seen = [(g.key, g.spp, g.passes) for g in groups]
@@ -129,7 +129,7 @@ def test_ppg_files_each_training_pass_under_its_iteration():
     guide = ppg.PPG(combination="inversevar")
     assert guide.image_moments and not ppg.PPG().image_moments
     guide.prepare(_Bounds([0, 0, 0], [1, 1, 1]))
-    keys = [guide.update(records(4, np.ones((4, 3))))["image_group"] for _ in range(7)]
+    keys = [guide.update(records(4, np.ones((4, 3)))).image_group for _ in range(7)]
     assert keys == [0, 1, 1, 2, 2, 2, 2]
 
 

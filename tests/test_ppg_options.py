@@ -130,7 +130,7 @@ def test_pixel_estimate_half_width_and_constant_image():
 
 def test_vapg_full_target_uses_the_pixel_estimate_and_mis_compensation():
     s, _ = scenes.load("cornell-box", 4, 2)
-    guide = ppg.VAPG(spatial_filter="nearest", directional_filter="nearest")
+    guide = ppg.PPG(distribution="full", spatial_filter="nearest", directional_filter="nearest")
     assert guide.config.distribution == "full" and "sample_index" in guide.record_fields
     guide.prepare(s)
     # before the first build: no MIS compensation (m = 1 even where p_g > 0) and I_px = 0.5
@@ -207,7 +207,7 @@ def test_learned_alpha_is_an_evaluated_per_leaf_array():
 @functools.lru_cache(maxsize=None)
 def trained(name, res, nee, passes=7, spp=4, **config):
     s, _ = scenes.load(name, res, res)
-    guide = ppg.PPG(**config) if config.get("distribution", "radiance") == "radiance" else ppg.VAPG(**config)
+    guide = ppg.PPG(**config)
     t = Tracer(s, TracerConfig(nee=nee, russian_roulette=False), guide)
     for i in range(passes):
         res_ = t.render_pass(spp, 500 + i, collect=True)

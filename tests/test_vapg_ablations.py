@@ -8,6 +8,7 @@ import pytest
 from harness import scenes
 from harness.backend import init
 from methods import ppg
+import methods
 from methods.base import ConfigError
 from test_ppg import records
 
@@ -16,18 +17,18 @@ mi = init()
 
 def _guide(**cfg):
     s, _ = scenes.load("cornell-box", 4, 2)
-    g = ppg.VAPG(spatial_filter="nearest", directional_filter="nearest", **cfg)
+    g = ppg.PPG(**{"distribution": "full", "spatial_filter": "nearest", "directional_filter": "nearest", **cfg})
     g.prepare(s)
     return g
 
 
 def test_defaults_are_the_spec():
-    c = ppg.VAPG().config
+    c = methods.create("vapg").config
     assert (c.estimate_floor, c.estimate_filter, c.estimate_frames, c.estimate_image, c.sqrt_build,
             c.mis_compensation) == (1e-3, "box", "all", "", True, True)
     for key, value in (("estimate_filter", "gauss"), ("estimate_frames", "first"), ("estimate_floor", -1.0)):
         with pytest.raises(ConfigError, match=key):
-            ppg.VAPG(**{key: value})
+            methods.create("vapg", {key: value})
 
 
 @pytest.mark.parametrize("cfg, expect", [

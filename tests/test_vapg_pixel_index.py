@@ -16,9 +16,9 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 
-class _VAPGWithBounce(ppg.VAPG):
+class _VAPGWithBounce(ppg.PPG):
     def __init__(self, **kw):
-        super().__init__(**kw)
+        super().__init__(**{"distribution": "full", **kw})
         self.record_fields = self.record_fields | {"bounce"}
 
 
@@ -60,7 +60,7 @@ def test_full_target_reads_the_estimate_at_lane_div_spp():
     """The full target divides by I_px at lane // records.spp, not at lane or lane // (spp·something)."""
     from test_ppg import records
     s, _ = scenes.load("cornell-box", 4, 2)
-    guide = ppg.VAPG(spatial_filter="nearest", directional_filter="nearest", mis_compensation=False)
+    guide = ppg.PPG(distribution="full", spatial_filter="nearest", directional_filter="nearest", mis_compensation=False)
     guide.prepare(s)
     guide._estimate = np.arange(1, 9, dtype=np.float64)[:, None].repeat(3, axis=1)   # I_px = pixel + 1
     for lane in (0, 5, 13, 31):
