@@ -3,7 +3,7 @@
 name: ci
 preset: practical
 scenes: [cornell-glossy, door, furnace]
-methods: [pt, ppg, vapg, df-n, df-l, df-l-nc]
+methods: all               # every registered method (methods/__init__.py); {all: true, except: [...]} to skip some
 budget: {spp: 32}
 spp_per_pass: 8
 runs: 2

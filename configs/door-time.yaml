@@ -5,7 +5,7 @@
 name: door-time
 preset: practical
 scenes: [door]
-methods: [pt, ppg, vapg, df-n, df-l, df-l-nc]
+methods: all               # every registered method (methods/__init__.py); {all: true, except: [...]} to skip some
 budget: {seconds: 60}
 spp_per_pass: 16
 runs: 5

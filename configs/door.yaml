@@ -7,7 +7,7 @@
 name: door
 preset: practical
 scenes: [door]
-methods: [pt, ppg, vapg, df-n, df-l, df-l-nc]
+methods: all               # every registered method (methods/__init__.py); {all: true, except: [...]} to skip some
 budget: {spp: 256}
 spp_per_pass: 4
 runs: 5

@@ -4,7 +4,7 @@
 name: equal-spp
 preset: practical
 scenes: [cornell-box, cornell-glossy, door, door-diffuse, corridor, sky-window, furnace]
-methods: [pt, ppg, vapg, df-n, df-l, df-l-nc]
+methods: all               # every registered method (methods/__init__.py); {all: true, except: [...]} to skip some
 budget: {spp: 256}
 spp_per_pass: 16
 runs: 3

@@ -6,7 +6,7 @@ Every entry point calls :func:`init` before touching Mitsuba, because
   with "Cannot select fminimum"), located through ``DRJIT_LIBLLVM_PATH`` which must be set before
   ``import mitsuba``;
 * ``mi.SamplingIntegrator`` and friends only exist after ``mi.set_variant``, so modules that subclass
-  Mitsuba types are imported after this (pitfalls G8).
+  Mitsuba types are imported after this.
 
 Variant choice, first match wins: the ``variant`` argument (from a config), the environment variable
 ``GUIDING_VARIANT``, ``cuda_ad_rgb`` when a CUDA device answers, else ``llvm_ad_rgb``.

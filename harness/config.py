@@ -217,9 +217,38 @@ def _scene_path(spec, folder):
     return path
 
 
+def _expand_all(entries, where) -> list:
+    """``methods: all``, ``methods: {all: true, except: [...]}`` or an ``all`` entry in the list: every
+    registered method (registry order), so a sweep picks up a new method without an edit."""
+    import methods
+    registered = methods.names()
+    if entries == "all":
+        return registered
+    if isinstance(entries, dict):
+        _unknown(entries, {"all", "except"}, f"{where} methods")
+        if entries.get("all") is not True:
+            raise UserError(f"'methods' in {where} as a mapping must say 'all: true' (optionally with 'except:')")
+        skip = entries.get("except") or []
+        if not isinstance(skip, list):
+            raise UserError(f"'except' of 'methods' in {where} must be a list of method names")
+        unknown = [m for m in skip if m not in registered]
+        if unknown:
+            raise UserError(f"'except' of 'methods' in {where} names unregistered methods {unknown}; "
+                            f"registered: {', '.join(registered)}")
+        return [m for m in registered if m not in skip]
+    if isinstance(entries, list) and "all" in entries:
+        named = {e for e in entries if isinstance(e, str) and e != "all"}
+        out = []
+        for e in entries:
+            out.extend([m for m in registered if m not in named] if e == "all" else [e])
+        return out
+    return entries
+
+
 def _methods(entries, where) -> list[MethodSpec]:
+    entries = _expand_all(entries, where)
     if not entries or not isinstance(entries, list):
-        raise UserError(f"'methods' in {where} must be a non-empty list")
+        raise UserError(f"'methods' in {where} must be a non-empty list, 'all', or {{all: true, except: [...]}}")
     out = []
     for e in entries:
         if isinstance(e, str):

@@ -1,6 +1,6 @@
 """Image error metrics and aggregation over runs (pure NumPy, float64).
 
-Definitions follow the team spec ``shared/specs/metrics.md`` (sections 1-3, 5, 6, 8, 9):
+Definitions:
 
 * **relMSE** (headline number): for every valid per-channel element,
   ``e = (y - r)**2 / (r**2 + eps)`` with ``eps = 0.01`` (radiance squared);

@@ -84,7 +84,8 @@ def _peak_rss_mb() -> float | None:
 
 
 def pass_seed(run_seed: int, pass_index: int) -> int:
-    """Distinct, never repeating sampler seeds for the passes of a run (pitfalls F2)."""
+    """Distinct, never repeating sampler seeds for the passes of a run: two passes with one seed would
+    draw the same samples, so averaging them would halve the samples without halving the variance."""
     return (run_seed * 1_000_003 + pass_index) % 0xFFFF0000
 
 
@@ -196,114 +197,188 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     """Train and render one (scene, method, seed) under the experiment's budget.
 
     Returns (row of numbers for the runs table, convergence rows, final image)."""
-    from harness import metrics
     from harness.tracer import TracerConfig
     tracer_cfg = TracerConfig.from_dict(exp.tracer)
     overrides = config_mod.method_overrides(spec, exp.method_defaults)
-    spp_pass = exp.spp_per_pass
     timed_budget = exp.budget_kind == "seconds"
 
-    _warm_up(scene, tracer_cfg, spec.method, overrides, spp_pass, timed_budget)
+    _warm_up(scene, tracer_cfg, spec.method, overrides, exp.spp_per_pass, timed_budget)
 
     mseed, tracer = _new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(seed))
     guide = tracer.guide
     trains = guide.needs_training
     _reset_peak_rss()
-    clock = Clock()
-    t = {"inference": 0.0, "training": 0.0, "cache": 0.0, "training_phase": 0.0}
-    total, spp, train_spp, n_pass, n_train, n_bad, dropped = None, 0, 0, 0, 0, 0, {}
-    conv, pending_spp, pending_sec = [], list(exp.checkpoints_spp), list(exp.checkpoints_seconds)
-    groups = {}  # image_group key -> ImageGroup: the passes a guide may weight (combine_images)
-    pass_log = []  # [training?, spp, seconds] of every pass: how the budget was spent
-    if timed_budget:
-        plan = TimeBudget(exp.budget, exp.training_fraction, trains, spp_pass)
-    else:
-        n_passes = int(exp.budget) // spp_pass
-        n_train_passes = int(round(exp.training_fraction * n_passes)) if trains else 0
+    cell = _CellTally(pending_spp=list(exp.checkpoints_spp), pending_sec=list(exp.checkpoints_seconds))
+    schedule = _Schedule(exp, timed_budget, trains)
     still_training = trains
     while True:
-        # ---- what the next pass is: training or rendering, and its spp --------------------------------
-        if timed_budget:
-            pass_spp = plan.next_pass(clock.elapsed, True) if still_training else None
-            training = pass_spp is not None
-        else:
-            if n_pass >= n_passes:
-                break
-            training, pass_spp = n_pass < n_train_passes, spp_pass
-        if still_training and not training:  # freeze once, timed as training
-            with clock:
-                t_up = time.perf_counter()
-                guide.end_training()
-                dt = time.perf_counter() - t_up
-            t["training"] += dt
-            t["training_phase"] += dt
+        planned = schedule.next_pass(cell.passes, cell.clock.elapsed, still_training)
+        if planned is None:
+            break
+        training, pass_spp = planned
+        if still_training and not training:
+            _freeze(guide, cell)
             still_training = False
-        if timed_budget and not training:
-            pass_spp = plan.next_pass(clock.elapsed, False)
+        if pass_spp is None:  # a render pass under a time budget: sized after the freeze, which took time
+            pass_spp = schedule.render_pass_spp(cell.clock.elapsed)
             if pass_spp is None:
                 break
-        # ---- the pass ------------------------------------------------------------------------------------
-        with clock:
-            start = clock.elapsed
-            res = tracer.render_pass(pass_spp, pass_seed(seed, n_pass), collect=training, moments=guide.image_moments)
-            t["inference"] += res.stats.get("guide_seconds", 0.0)
-            learned = None
-            if training:
-                t_up = time.perf_counter()
-                learned = learn_from_pass(guide, res)
-                dt = time.perf_counter() - t_up
-                t["cache"] += learned.cache_seconds
-                t["training"] += dt - learned.cache_seconds
-                for k, v in (res.records.counts if res.records else {}).items():
-                    dropped[k] = dropped.get(k, 0) + int(v)
-        pass_seconds = clock.elapsed - start
-        pass_log.append([int(training), int(res.spp), round(pass_seconds, 6)])
-        if timed_budget:
-            plan.record(training, res.spp, pass_seconds)
-        if training:
-            n_train += 1
-            train_spp += res.spp
-            t["training_phase"] += pass_seconds
-        image = res.image.astype(np.float64) * res.spp
-        total = image if total is None else total + image
-        _add_to_group(groups, learned.image_group if training else "render", image, res.spp, res.moments)
-        spp += res.spp
-        n_pass += 1
-        n_bad += res.stats["n_nonfinite"]
+        res, learned, seconds = _run_pass(tracer, guide, cell, training, pass_spp, seed)
+        schedule.record(training, res.spp, seconds)
+        _account_pass(cell, res, learned, training, seconds)
         if progress is not None:
-            progress(n_pass, spp, clock.elapsed)
-        # ---- convergence snapshots (outside the clock) -------------------------------------------------
-        due = [c for c in pending_spp if spp >= c] + [c for c in pending_sec if clock.elapsed >= c]
-        if due:
-            snapshot = combined_image(guide, groups, total, spp)
-            m = metrics.image_metrics(snapshot, ref)
-            conv.append({"spp": spp, "seconds": clock.elapsed, "relmse": m["relmse"], "mse": m["mse"],
-                         "mape": m["mape"], "status": m["status"]})
-            if exp.save_snapshots:
-                conv[-1]["image"] = snapshot.astype(np.float32)
-            pending_spp = [c for c in pending_spp if spp < c]
-            pending_sec = [c for c in pending_sec if clock.elapsed < c]
+            progress(cell.passes, cell.spp, cell.clock.elapsed)
+        _take_snapshots(exp, guide, cell, ref)
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
         guide.end_training()
-    final = combined_image(guide, groups, total, spp)
+    return _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
+
+
+class _Schedule:
+    """Which pass comes next, as the module docstring's schedule says: training passes, then render
+    passes. With an spp budget a fixed count of ``spp_per_pass`` passes, the first
+    ``round(fraction * passes)`` training; with a time budget, :class:`TimeBudget` sizes every pass."""
+
+    def __init__(self, exp, timed: bool, trains: bool):
+        self.exp, self.timed = exp, timed
+        if timed:
+            self.plan = TimeBudget(exp.budget, exp.training_fraction, trains, exp.spp_per_pass)
+        else:
+            self.n_passes = int(exp.budget) // exp.spp_per_pass
+            self.n_train_passes = int(round(exp.training_fraction * self.n_passes)) if trains else 0
+
+    def next_pass(self, n_pass: int, elapsed: float, still_training: bool):
+        """(training?, spp) of the next pass, or None when an spp budget is spent. Under a time budget
+        a render pass comes back as (False, None): its size is planned by :meth:`render_pass_spp`."""
+        if self.timed:
+            spp = self.plan.next_pass(elapsed, True) if still_training else None
+            return spp is not None, spp
+        if n_pass >= self.n_passes:
+            return None
+        return n_pass < self.n_train_passes, self.exp.spp_per_pass
+
+    def render_pass_spp(self, elapsed: float) -> int | None:
+        """spp of the next render pass under a time budget, or None: the budget is spent."""
+        return self.plan.next_pass(elapsed, False)
+
+    def record(self, training: bool, spp: int, seconds: float) -> None:
+        """A finished pass's cost, from which a time budget predicts the next ones."""
+        if self.timed:
+            self.plan.record(training, spp, seconds)
+
+
+@dataclasses.dataclass
+class _CellTally:
+    """What a cell has done so far: its clock and time split, passes, samples and image sums."""
+    pending_spp: list                       # convergence checkpoints not reached yet
+    pending_sec: list
+    clock: Clock = dataclasses.field(default_factory=Clock)
+    times: dict = dataclasses.field(default_factory=lambda: {"inference": 0.0, "training": 0.0, "cache": 0.0,
+                                                             "training_phase": 0.0})
+    total: np.ndarray | None = None         # sum over passes of image·spp
+    spp: int = 0
+    train_spp: int = 0
+    passes: int = 0
+    training_passes: int = 0
+    n_bad: int = 0                          # non-finite samples the tracer dropped
+    dropped: dict = dataclasses.field(default_factory=dict)  # records dropped, by reason
+    groups: dict = dataclasses.field(default_factory=dict)   # image_group key -> ImageGroup (combine_images)
+    pass_log: list = dataclasses.field(default_factory=list)  # [training?, spp, seconds] of every pass
+    conv: list = dataclasses.field(default_factory=list)      # convergence rows
+
+
+def _freeze(guide, cell: _CellTally) -> None:
+    """End the guide's training, once, timed as training."""
+    with cell.clock:
+        t_up = time.perf_counter()
+        guide.end_training()
+        dt = time.perf_counter() - t_up
+    cell.times["training"] += dt
+    cell.times["training_phase"] += dt
+
+
+def _run_pass(tracer, guide, cell: _CellTally, training: bool, pass_spp: int, run_seed: int):
+    """One pass on the clock: the render (records collected if ``training``) and, if training, the
+    guide's update, with the guide inference, training and cache time split off.
+    Returns (PassResult, UpdateResult or None, the pass's seconds)."""
+    t = cell.times
+    with cell.clock:
+        start = cell.clock.elapsed
+        res = tracer.render_pass(pass_spp, pass_seed(run_seed, cell.passes), collect=training,
+                                 moments=guide.image_moments)
+        t["inference"] += res.stats.get("guide_seconds", 0.0)
+        learned = None
+        if training:
+            t_up = time.perf_counter()
+            learned = learn_from_pass(guide, res)
+            dt = time.perf_counter() - t_up
+            t["cache"] += learned.cache_seconds
+            t["training"] += dt - learned.cache_seconds
+            for k, v in (res.records.counts if res.records else {}).items():
+                cell.dropped[k] = cell.dropped.get(k, 0) + int(v)
+    return res, learned, cell.clock.elapsed - start
+
+
+def _account_pass(cell: _CellTally, res, learned, training: bool, seconds: float) -> None:
+    """Add a finished pass to the cell: its log entry, counts, and its image to the sums."""
+    cell.pass_log.append([int(training), int(res.spp), round(seconds, 6)])
+    if training:
+        cell.training_passes += 1
+        cell.train_spp += res.spp
+        cell.times["training_phase"] += seconds
+    image = res.image.astype(np.float64) * res.spp
+    cell.total = image if cell.total is None else cell.total + image
+    _add_to_group(cell.groups, learned.image_group if training else "render", image, res.spp, res.moments)
+    cell.spp += res.spp
+    cell.passes += 1
+    cell.n_bad += res.stats["n_nonfinite"]
+
+
+def _convergence_row(spp: int, seconds: float, m: dict) -> dict:
+    return {"spp": spp, "seconds": seconds, "relmse": m["relmse"], "mse": m["mse"], "mape": m["mape"],
+            "status": m["status"]}
+
+
+def _take_snapshots(exp, guide, cell: _CellTally, ref) -> None:
+    """A convergence row (and image, if asked) at every checkpoint the cell has now passed, by spp
+    or seconds; called outside the clock, so metrics never count as the method's time."""
+    from harness import metrics
+    spp, elapsed = cell.spp, cell.clock.elapsed
+    due = [c for c in cell.pending_spp if spp >= c] + [c for c in cell.pending_sec if elapsed >= c]
+    if not due:
+        return
+    snapshot = combined_image(guide, cell.groups, cell.total, spp)
+    cell.conv.append(_convergence_row(spp, elapsed, metrics.image_metrics(snapshot, ref)))
+    if exp.save_snapshots:
+        cell.conv[-1]["image"] = snapshot.astype(np.float32)
+    cell.pending_spp = [c for c in cell.pending_spp if spp < c]
+    cell.pending_sec = [c for c in cell.pending_sec if elapsed < c]
+
+
+def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int, timed_budget: bool):
+    """The final image, its metrics (also the last convergence row) and the cell's row for the runs
+    table, with the tracer settings actually in force. Returns (row, convergence rows, final image)."""
+    from harness import metrics
+    guide, t, elapsed, spp = tracer.guide, cell.times, cell.clock.elapsed, cell.spp
+    final = combined_image(guide, cell.groups, cell.total, spp)
     m = metrics.image_metrics(final, ref)
-    if not conv or conv[-1]["spp"] != spp:
-        conv.append({"spp": spp, "seconds": clock.elapsed, "relmse": m["relmse"], "mse": m["mse"],
-                     "mape": m["mape"], "status": m["status"]})
-    tracing = clock.elapsed - t["inference"] - t["training"] - t["cache"]
-    row = {**m, "spp": spp, "passes": n_pass, "training_passes": n_train,
-           "training_share_realised": (train_spp / spp) if spp else 0.0,
-           "training_share_time": (t["training_phase"] / clock.elapsed) if clock.elapsed else 0.0,
-           "budget_error": (clock.elapsed / exp.budget - 1.0) if timed_budget else float("nan"),
-           "seconds": clock.elapsed, "seconds_tracing": tracing, "seconds_inference": t["inference"],
+    if not cell.conv or cell.conv[-1]["spp"] != spp:
+        cell.conv.append(_convergence_row(spp, elapsed, m))
+    tracing = elapsed - t["inference"] - t["training"] - t["cache"]
+    row = {**m, "spp": spp, "passes": cell.passes, "training_passes": cell.training_passes,
+           "training_share_realised": (cell.train_spp / spp) if spp else 0.0,
+           "training_share_time": (t["training_phase"] / elapsed) if elapsed else 0.0,
+           "budget_error": (elapsed / exp.budget - 1.0) if timed_budget else float("nan"),
+           "seconds": elapsed, "seconds_tracing": tracing, "seconds_inference": t["inference"],
            "seconds_training": t["training"], "seconds_cache": t["cache"],
            "seconds_training_phase": t["training_phase"], "peak_rss_mb": _peak_rss_mb(),
-           "n_nonfinite_samples": n_bad, "records_dropped": json.dumps(dropped), "method_seed": mseed,
-           "pass_log": json.dumps(pass_log),
-           "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(groups.values(),
-                                                                          image_weights(guide, groups, spp))]),
-           "effective": json.dumps(tracer.effective(), sort_keys=True), "method_config": json.dumps(overrides, sort_keys=True)}
-    return row, conv, final
+           "n_nonfinite_samples": cell.n_bad, "records_dropped": json.dumps(cell.dropped), "method_seed": mseed,
+           "pass_log": json.dumps(cell.pass_log),
+           "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(),
+                                                                          image_weights(guide, cell.groups, spp))]),
+           "effective": json.dumps(tracer.effective(), sort_keys=True),
+           "method_config": json.dumps(overrides, sort_keys=True)}
+    return row, cell.conv, final
 
 
 def learn_from_pass(guide, res):

@@ -5,12 +5,13 @@ sampling, optional next-event estimation with MIS (power or balance heuristic), 
 roulette from ``rr_depth``; plus the guided one-sample mixture ``alpha*p_bsdf + (1-alpha)*p_guide``,
 whose pdf is used in *both* MIS weights (at the NEE direction and as the pdf of the next emitter hit).
 Strategy first, then sample: a delta lobe reached through the BSDF branch gets weight ``w/alpha`` and
-no MIS (pitfalls B1, B2). Delta vertices are never guided and never recorded.
+no MIS; the guide has no delta component, so this keeps the estimator unbiased. Delta vertices are
+never guided and never recorded.
 
 Depth: ``max_scattering_events`` counts scattering events (the DF paper's "max bounce 6" is 6). The
 Mitsuba ``max_depth`` of the same setting is events + 1; :attr:`TracerConfig.max_depth` gives it.
 
-One bounce body (:meth:`Tracer._bounce`), two ways to run it:
+One bounce body (:meth:`Tracer._bounce`, a sequence of named stages), two ways to run it:
 
 * **megakernel**: a symbolic ``dr.while_loop``; pure Dr.Jit guides (PT, PPG) are traced into the
   same kernel, so PT costs what native ``path`` costs;
@@ -24,7 +25,8 @@ Wavefront render passes compact dead lanes by default (``compaction``), which sw
 to per-lane PCG32 streams: same expectation, different noise (see ``_wavefront_compacted``).
 
 Output goes through the sensor's film (``ImageBlock.put`` with the scene's reconstruction filter),
-using the camera-ray and splatting helpers of Mitsuba's own Python integrators.
+using the camera-ray and splatting helpers of Mitsuba's own Python integrators. Training records are
+assembled by :mod:`harness.records`; compacted wavefronts draw from :mod:`harness.lane_rng`.
 """
 from __future__ import annotations
 
@@ -35,8 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from harness import backend
-from methods.base import (BASIC_RECORD_FIELDS, NEE_SAMPLE_FIELDS, NEXT_VERTEX_FIELDS, RECORD_FIELDS, ConfigError, GuideVertex, Query,
-                          Records, make_config)
+from harness.lane_rng import LaneRNG
+from harness.records import RecordBuilder, bsdf_roughness
+from methods.base import ConfigError, GuideVertex, Query, Records, make_config
 
 mi = backend.init()
 import drjit as dr  # noqa: E402  (after the variant is set)
@@ -128,31 +131,54 @@ def _interaction(si) -> mi.Interaction3f:
     return it
 
 
-def bsdf_roughness(bsdf, si, active):
-    """Per-lane roughness on the microfacet alpha scale, the ``roughness`` of queries and records.
-
-    A lane whose BSDF has a glossy lobe gets its alpha: the "alpha" attribute of the rough plugins
-    (roughconductor, roughplastic, roughdielectric, ...), the square of ``principled``'s "roughness"
-    (Mitsuba's principled alpha is roughness², so a guide's sqrt gives back the roughness itself), or
-    sqrt(alpha_u·alpha_v) for anisotropic microfacets. A lane with a diffuse lobe and no glossy one
-    (diffuse, smooth plastic's base) gets 1, the roughest value; delta-only lanes, inactive lanes and
-    glossy BSDFs that expose none of these attributes (blendbsdf, for one) get 0. Flags and attributes
-    are read per lane, so a wavefront of mixed BSDFs needs no host-side loop."""
-    flags = bsdf.flags()
-    glossy = active & mi.has_flag(flags, mi.BSDFFlags.Glossy)
-    diffuse = active & mi.has_flag(flags, mi.BSDFFlags.Diffuse)
-    alpha = bsdf.eval_attribute_1("alpha", si, glossy)
-    # An absent attribute reads as 0, so each fallback is looked up only where the previous found none.
-    missing = glossy & (alpha == 0.0)
-    alpha = dr.select(missing, dr.square(bsdf.eval_attribute_1("roughness", si, missing)), alpha)
-    missing = glossy & (alpha == 0.0)
-    anisotropic = dr.sqrt(bsdf.eval_attribute_1("alpha_u", si, missing) * bsdf.eval_attribute_1("alpha_v", si, missing))
-    alpha = dr.select(missing, anisotropic, alpha)
-    return dr.select(glossy, alpha, dr.select(diffuse, mi.Float(1.0), mi.Float(0.0)))
-
-
 def _finite(x):
     return dr.all(dr.isfinite(x))
+
+
+# ---- values the bounce's stages hand each other (plain containers, never loop state) -------------------
+@dataclass
+class Vertex:
+    """The path vertex a bounce is at, for every lane."""
+    si: mi.SurfaceInteraction3f     # the hit of the current ray
+    bsdf: mi.BSDFPtr                # its BSDF
+    smooth: mi.Bool                 # the BSDF has a non-delta lobe
+    active_next: mi.Bool            # lane active, hit valid and another scattering event allowed
+    guided: mi.Bool                 # active_next & smooth: where NEE is done and the guide is asked
+
+
+@dataclass
+class LightSample:
+    """The NEE sample of a vertex: a direction towards a light."""
+    ds: mi.DirectionSample3f
+    weight: mi.Spectrum             # emitter radiance / light pdf (as ``sample_emitter_direction`` returns it)
+    active: mi.Bool                 # lanes where the sample exists (guided lanes with a non-zero light pdf)
+    wo_local: mi.Vector3f           # its direction in the vertex's local frame
+
+
+@dataclass
+class BSDFDraw:
+    """The BSDF's own sample at a vertex, with f·cos and pdf at the NEE direction (one BSDF call)."""
+    bs: mi.BSDFSample3f
+    weight: mi.Spectrum             # f·cos / pdf of the BSDF sample
+    u2: mi.Point2f                  # the 2D sample it used (a guide may reuse it)
+    f_em: mi.Spectrum               # f·cos at the NEE direction
+    pdf_em: mi.Float                # BSDF pdf of the NEE direction
+
+
+@dataclass
+class Scatter:
+    """How the path leaves a vertex: the BSDF's sample, or the guided mixture's."""
+    wo: mi.Vector3f                 # world direction of the next ray
+    weight: mi.Spectrum             # throughput factor of that direction
+    eta: mi.Float                   # relative IOR it crosses (Russian roulette's eta factor)
+    pdf: mi.Float                   # pdf that produced wo (the next emitter hit's MIS weight uses it)
+    pdf_em: mi.Float                # pdf of this strategy at the NEE direction (NEE's MIS weight)
+    f_wo: mi.Spectrum               # f·cos at wo
+    delta: mi.Bool                  # wo came from a delta lobe
+    null: mi.Bool                   # wo went straight through a null interface
+    pdf_bsdf: mi.Float              # the BSDF's pdf of wo (records)
+    pdf_guide: mi.Float             # the guide's pdf of wo (records; 0 without a guide)
+    bad_guide: mi.Bool              # the guide gave a non-finite output at this lane
 
 
 class Tracer:
@@ -275,30 +301,32 @@ class Tracer:
     def _wavefront(self, state, sampler, collect):
         if self.config.compaction == "on" and not collect:
             return self._wavefront_compacted(state, sampler)
+        # built per pass, so it sees the record fields the guide asks for now
+        builder = RecordBuilder(self.config.record_target, self.guide.record_fields) if collect else None
         bounces, lanes = [], []
         stats = {"bounces": 0}
         bounce = 0
         while True:
-            state, out = self._bounce(state, sampler, coherent=bounce == 0, collect=collect)
+            state, out = self._bounce(state, sampler, coherent=bounce == 0, records=builder)
             dr.schedule(state, out)
             sampler.schedule_state()
             dr.eval()
             lanes.append(dr.count(state.active)[0] if dr.width(state.active) else 0)
             if collect:
-                bounces.append(self._compress_records(out))
+                bounces.append(builder.compress(out))
             bounce += 1
             if lanes[-1] == 0:
                 break
         stats.update(bounces=bounce, live_lanes=[int(x) for x in lanes])
-        records = self._finish_records(bounces) if collect else None
+        records = builder.finish(bounces) if collect else None
         return state, records, stats
 
     def _wavefront_compacted(self, state, sampler):
         """Wavefront that gathers the live lanes into a narrower wavefront once few are left.
 
         ``mi.Sampler`` state cannot be gathered, so path sampling here draws from per-lane PCG32
-        streams keyed by the sample index and salted by the pass seed (never the sampler's own TEA
-        seeding, which would replay its stream: tracer.md pitfall 6). The estimate is therefore
+        streams keyed by the sample index and salted by the pass seed (not a re-seeded sampler:
+        re-seeding it per gathered lane would replay the stream it already handed out). The estimate is therefore
         statistically equal to, not bit-equal with, the uncompacted one (tested). Training passes
         never compact: their records index per-bounce arrays by lane.
         """
@@ -339,163 +367,192 @@ class Tracer:
     # ------------------------------------------------------------------------------------------
     # The bounce body shared by both loops
     # ------------------------------------------------------------------------------------------
-    def _bounce(self, s: PathState, sampler, coherent, collect: bool = False):
+    def _bounce(self, s: PathState, sampler, coherent, records: RecordBuilder | None = None):
         """One path vertex for every lane: emission, NEE, BSDF/guide sampling, MIS, Russian roulette.
 
         Sampler dimensions per bounce, in path.cpp order: NEE 2D (if NEE), BSDF 1D + 2D, strategy
-        selection 1D (guided methods only), RR 1D (if RR). Every state update is masked by
-        ``s.active`` so the same code is correct in the wavefront, where dead lanes are not skipped.
-        """
-        scene, active = self.scene, s.active
-        si = scene.ray_intersect(s.ray, ray_flags=mi.RayFlags.All, coherent=coherent, active=active)
+        selection 1D (guided methods only), RR 1D (if RR); the stages are called in that order. Every
+        state update is masked by ``s.active`` so the same code is correct in the wavefront, where
+        dead lanes are not skipped. Stages are pure functions of Dr.Jit values and branch in Python
+        only on settings, so the whole body traces into the megakernel's symbolic loop.
+        Returns (next state, this vertex's training outputs when ``records`` is given, else None)."""
+        si = self.scene.ray_intersect(s.ray, ray_flags=mi.RayFlags.All, coherent=coherent, active=s.active)
+        Le, emitted = self._emission(s, si)
+        v = self._vertex(s, si)
+        light = self._sample_light(v, sampler)
+        draw = self._sample_bsdf(s, v, light, sampler)
+        step = self._guided_mixture(v, draw, light, sampler) if self.guided else self._bsdf_scatter(v, draw)
+        nee_L, mis_em = self._nee_contribution(s, light, draw, step)
+        L, emitted, nee_L, bad = self._accumulate(s, emitted, nee_L)
+        new, beta_next, carries = self._continue_path(s, v, step, L, bad, sampler)
+        if records is None:
+            return new, None
+        return new, self._record_outputs(records, s, v, Le, emitted, nee_L, light, mis_em, draw, step, beta_next,
+                                         carries)
 
-        # ---- Emission at the hit (area emitter or environment), MIS-weighted against NEE ---------------
-        ds = mi.DirectionSample3f(scene, si, s.prev_it)
-        Le = s.beta * ds.emitter.eval(si, active & (s.prev_pdf > 0))
-        if self.nee:
-            em_pdf = scene.pdf_emitter_direction(s.prev_it, ds, active & ~s.prev_delta)
-            emitted = Le * _mis(s.prev_pdf, em_pdf, self.power)
-        else:
-            emitted = Le
+    def _emission(self, s, si):
+        """Emission at the hit (area emitter or environment) times the throughput: (unweighted,
+        MIS-weighted against NEE). With NEE the previous vertex could also have sampled this emitter,
+        so the hit is weighted by the pdf that produced the ray against the light pdf; after a delta
+        vertex, which NEE cannot serve, the light pdf is masked to 0 and the weight is 1."""
+        ds = mi.DirectionSample3f(self.scene, si, s.prev_it)
+        Le = s.beta * ds.emitter.eval(si, s.active & (s.prev_pdf > 0))
+        if not self.nee:
+            return Le, Le
+        em_pdf = self.scene.pdf_emitter_direction(s.prev_it, ds, s.active & ~s.prev_delta)
+        return Le, Le * _mis(s.prev_pdf, em_pdf, self.power)
 
-        active_next = active & (s.depth + 1 < self.max_depth) & si.is_valid()
+    def _vertex(self, s, si) -> Vertex:
+        """The hit's BSDF and which lanes may scatter again from a smooth lobe."""
+        active_next = s.active & (s.depth + 1 < self.max_depth) & si.is_valid()
         bsdf = si.bsdf(s.ray)
         smooth = mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-        ctx = mi.BSDFContext()
+        return Vertex(si=si, bsdf=bsdf, smooth=smooth, active_next=active_next, guided=active_next & smooth)
 
-        # ---- Next-event estimation: sample a light (only where another bounce is allowed) -------------
-        if self.nee:
-            active_em = active_next & smooth
-            ds_em, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True, active_em)
-            active_em &= ds_em.pdf != 0.0
-            wo_em_local = si.to_local(ds_em.d)
-        else:
-            wo_em_local = dr.zeros(mi.Vector3f)
+    def _sample_light(self, v, sampler) -> LightSample | None:
+        """Next-event estimation: one 2D draw picks a direction towards a light, at the lanes where
+        another bounce is allowed and the BSDF has a smooth lobe (a delta lobe's f is 0 at any
+        sampled direction). None without NEE (no draw)."""
+        if not self.nee:
+            return None
+        si = v.si
+        ds, weight = self.scene.sample_emitter_direction(si, sampler.next_2d(), True, v.guided)
+        return LightSample(ds=ds, weight=weight, active=v.guided & (ds.pdf != 0.0), wo_local=si.to_local(ds.d))
 
-        # ---- BSDF sample, and f/pdf at the light direction, in one call ---------------------------------
-        s1, s2 = sampler.next_1d(), sampler.next_2d()
-        f_em, pdf_em_bsdf, bs, bsdf_weight = bsdf.eval_pdf_sample(ctx, si, wo_em_local, s1, s2,
-                                                                  active & si.is_valid())
-        sampled_delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-        wo = si.to_world(bs.wo)
-        weight, eta = bsdf_weight, bs.eta
-        pdf_wo, pdf_em = bs.pdf, pdf_em_bsdf
-        guided = active_next & smooth
+    def _sample_bsdf(self, s, v, light, sampler) -> BSDFDraw:
+        """The BSDF's sample (1D + 2D draws) and, in the same call, f·cos and pdf at the NEE direction."""
+        si = v.si
+        wo_em_local = dr.zeros(mi.Vector3f) if light is None else light.wo_local
+        u1, u2 = sampler.next_1d(), sampler.next_2d()
+        f_em, pdf_em, bs, weight = v.bsdf.eval_pdf_sample(mi.BSDFContext(), si, wo_em_local, u1, u2,
+                                                          s.active & si.is_valid())
+        return BSDFDraw(bs=bs, weight=weight, u2=u2, f_em=f_em, pdf_em=pdf_em)
 
-        # ---- Guided one-sample mixture (skipped entirely for PT) -----------------------------------------
-        if self.guided:
-            u_select = sampler.next_1d()
-            query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
-                          roughness=bsdf_roughness(bsdf, si, guided) if self.product else None)
-            wo_em = si.to_world(wo_em_local) if self.nee else dr.zeros(mi.Vector3f)
-            # A guide whose alpha is a constant lets the strategy be chosen before the call, so a host
-            # guide evaluates its conditional once per lane: at its own sample or at the BSDF's.
-            fixed = self.guide.fixed_bsdf_fraction
-            pick = None if fixed is None else guided & (u_select >= fixed)
-            g = self._guide_vertex(query, s2, wo, wo_em, guided, (si, bs, bsdf_weight, f_em, pdf_em_bsdf, u_select),
-                                   pick)
-            # A non-finite guide output is counted; alpha falls back to 1 (BSDF sampling) and a bad
-            # pdf to 0, so it can never reach the image (pitfalls H7).
-            bad_guide = guided & ~(dr.isfinite(g.alpha) & dr.isfinite(g.pdf_wo) & dr.isfinite(g.pdf_bsdf)
-                                   & dr.isfinite(g.pdf_nee) & _finite(g.wo))
-            g.pdf_wo, g.pdf_bsdf, g.pdf_nee = (dr.select(dr.isfinite(x), x, 0.0) for x in (g.pdf_wo, g.pdf_bsdf, g.pdf_nee))
-            alpha = dr.select(guided & dr.isfinite(g.alpha), dr.clip(g.alpha, 0.0, 1.0), 1.0)
-            pick_guide = guided & (u_select >= alpha)
-            f_g, pdf_g_bsdf = bsdf.eval_pdf(ctx, si, si.to_local(g.wo), pick_guide)
-            delta_pick = ~pick_guide & sampled_delta
-            p_bsdf_wo = dr.select(pick_guide, pdf_g_bsdf, bs.pdf)
-            p_guide_wo = dr.select(pick_guide, g.pdf_wo, g.pdf_bsdf)
-            pdf_mix = alpha * p_bsdf_wo + (1.0 - alpha) * p_guide_wo
-            f_wo = dr.select(pick_guide, f_g, bsdf_weight * bs.pdf)
-            weight = dr.select(delta_pick, bsdf_weight / alpha,
-                               dr.select(pdf_mix > 0, f_wo / pdf_mix, 0.0))
-            wo = dr.select(pick_guide, g.wo, wo)
-            eta = dr.select(pick_guide, 1.0, bs.eta)  # RR's eta factor is only known for BSDF samples
-            pdf_wo = dr.select(delta_pick, bs.pdf, pdf_mix)
-            pdf_em = alpha * pdf_em_bsdf + (1.0 - alpha) * g.pdf_nee
-            sampled_delta = delta_pick
-            null = ~pick_guide & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
-        else:
-            bad_guide = mi.Bool(False)
-            f_wo = bsdf_weight * bs.pdf
-            null = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null)
+    def _bsdf_scatter(self, v, draw) -> Scatter:
+        """The path continues with the BSDF's sample (no guide in use)."""
+        bs = draw.bs
+        return Scatter(wo=v.si.to_world(bs.wo), weight=draw.weight, eta=bs.eta, pdf=bs.pdf, pdf_em=draw.pdf_em,
+                       f_wo=draw.weight * bs.pdf, delta=mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta),
+                       null=mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null), pdf_bsdf=bs.pdf,
+                       pdf_guide=mi.Float(0.0), bad_guide=mi.Bool(False))
 
-        # ---- NEE contribution with the (mixture) BSDF pdf in its MIS weight -------------------------------
-        if self.nee:
-            mis_em = dr.select(ds_em.delta, 1.0, _mis(ds_em.pdf, pdf_em, self.power))
-            nee_L = dr.select(active_em, s.beta * f_em * em_weight * mis_em, 0.0)
-        else:
-            nee_L = mi.Spectrum(0.0)
+    def _guided_mixture(self, v, draw, light, sampler) -> Scatter:
+        """The one-sample mixture alpha·p_bsdf + (1-alpha)·p_guide (one 1D draw for the strategy).
 
-        # ---- Accumulate; non-finite contributions are dropped and counted ----------------------------------
-        emitted = dr.select(active, emitted, 0.0)
+        The strategy is chosen first (``u_select`` against the guide's alpha), then the chosen
+        strategy's sample is used; the mixture pdf weights it and enters both MIS weights (at the NEE
+        direction and, as ``pdf``, at the next emitter hit). The guide has no delta component, so a
+        delta lobe reached through the BSDF branch gets the weight w/alpha (the BSDF's weight over the
+        probability of that branch) and no MIS, which keeps the estimator unbiased. Lanes the guide is
+        not asked at have alpha = 1 and keep the BSDF sample."""
+        si, bs = v.si, draw.bs
+        u_select = sampler.next_1d()
+        wo_bsdf = si.to_world(bs.wo)
+        g, alpha, bad_guide = self._ask_guide(v, draw, wo_bsdf, light, u_select)
+        pick_guide = v.guided & (u_select >= alpha)
+        f_g, pdf_g_bsdf = v.bsdf.eval_pdf(mi.BSDFContext(), si, si.to_local(g.wo), pick_guide)
+        delta_pick = ~pick_guide & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+        p_bsdf_wo = dr.select(pick_guide, pdf_g_bsdf, bs.pdf)
+        p_guide_wo = dr.select(pick_guide, g.pdf_wo, g.pdf_bsdf)
+        pdf_mix = alpha * p_bsdf_wo + (1.0 - alpha) * p_guide_wo
+        f_wo = dr.select(pick_guide, f_g, draw.weight * bs.pdf)
+        return Scatter(
+            wo=dr.select(pick_guide, g.wo, wo_bsdf),
+            weight=dr.select(delta_pick, draw.weight / alpha, dr.select(pdf_mix > 0, f_wo / pdf_mix, 0.0)),
+            eta=dr.select(pick_guide, 1.0, bs.eta),  # RR's eta factor is only known for BSDF samples
+            pdf=dr.select(delta_pick, bs.pdf, pdf_mix),
+            pdf_em=alpha * draw.pdf_em + (1.0 - alpha) * g.pdf_nee,
+            f_wo=f_wo, delta=delta_pick, null=~pick_guide & mi.has_flag(bs.sampled_type, mi.BSDFFlags.Null),
+            pdf_bsdf=p_bsdf_wo, pdf_guide=p_guide_wo, bad_guide=bad_guide)
+
+    def _ask_guide(self, v, draw, wo_bsdf, light, u_select):
+        """The guide's answer at the guided lanes, made safe: (GuideVertex, alpha, bad lanes).
+
+        A non-finite guide output must never reach the image: such a lane is flagged (to be counted),
+        its alpha falls back to 1 (BSDF sampling) and a non-finite pdf to 0."""
+        si, guided = v.si, v.guided
+        query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
+                      roughness=bsdf_roughness(v.bsdf, si, guided) if self.product else None)
+        wo_em = dr.zeros(mi.Vector3f) if light is None else si.to_world(light.wo_local)
+        # A guide whose alpha is a constant lets the strategy be chosen before the call, so a host
+        # guide evaluates its conditional once per lane: at its own sample or at the BSDF's.
+        fixed = self.guide.fixed_bsdf_fraction
+        pick = None if fixed is None else guided & (u_select >= fixed)
+        g = self._guide_vertex(query, draw.u2, wo_bsdf, wo_em, guided,
+                               (si, draw.bs, draw.weight, draw.f_em, draw.pdf_em, u_select), pick)
+        bad = guided & ~(dr.isfinite(g.alpha) & dr.isfinite(g.pdf_wo) & dr.isfinite(g.pdf_bsdf)
+                         & dr.isfinite(g.pdf_nee) & _finite(g.wo))
+        g.pdf_wo, g.pdf_bsdf, g.pdf_nee = (dr.select(dr.isfinite(x), x, 0.0) for x in (g.pdf_wo, g.pdf_bsdf, g.pdf_nee))
+        alpha = dr.select(guided & dr.isfinite(g.alpha), dr.clip(g.alpha, 0.0, 1.0), 1.0)
+        return g, alpha, bad
+
+    def _nee_contribution(self, s, light, draw, step):
+        """The light sample's radiance, MIS-weighted against the pdf the path's own strategy (the
+        mixture at guided lanes) gives its direction; a delta light cannot be hit by sampling, so it
+        gets weight 1. Returns (contribution, MIS weight); zero and None without NEE."""
+        if light is None:
+            return mi.Spectrum(0.0), None
+        mis = dr.select(light.ds.delta, 1.0, _mis(light.ds.pdf, step.pdf_em, self.power))
+        return dr.select(light.active, s.beta * draw.f_em * light.weight * mis, 0.0), mis
+
+    def _accumulate(self, s, emitted, nee_L):
+        """Add the vertex's emission and NEE to the path's radiance. A non-finite contribution is
+        dropped, so it never reaches the image, and flagged to be counted. Returns (L, emitted,
+        nee_L, flagged lanes)."""
+        emitted = dr.select(s.active, emitted, 0.0)
         bad_em, bad_nee = ~_finite(emitted), ~_finite(nee_L)
         emitted = dr.select(bad_em, 0.0, emitted)
         nee_L = dr.select(bad_nee, 0.0, nee_L)
-        L = s.L + emitted + nee_L
+        return s.L + emitted + nee_L, emitted, nee_L, bad_em | bad_nee
 
-        # ---- Continue the path ---------------------------------------------------------------------------
-        beta_next = s.beta * weight
+    def _continue_path(self, s, v, step, L, bad, sampler):
+        """The next path state: throughput, depth, Russian roulette, the next ray, and what the next
+        emitter hit's MIS needs. A lane ends without another bounce, with a zero throughput or with
+        a non-finite one (flagged and counted, like ``bad``). Returns (state, throughput before RR,
+        lanes whose throughput stayed finite and non-zero)."""
+        si, active = v.si, s.active
+        beta_next = s.beta * step.weight
         depth = dr.select(active & si.is_valid(), s.depth + 1, s.depth)
-        eta_next = s.eta * eta
+        eta = s.eta * step.eta
         beta_max = dr.max(beta_next)
-        bad_beta = active_next & ~dr.isfinite(beta_max)
-        alive = active_next & (beta_max != 0.0) & ~bad_beta
-        beta_rr = beta_next
-        if self.config.russian_roulette:
-            rr_prob = dr.minimum(beta_max * dr.square(eta_next), 0.95)
-            rr_active = depth >= self.config.rr_depth
-            rr_continue = sampler.next_1d() < rr_prob
-            beta_rr = dr.select(rr_active, beta_next * dr.rcp(rr_prob), beta_next)
-            alive &= ~rr_active | rr_continue
-
-        n_bad = s.n_bad + dr.select(active & (bad_em | bad_nee | bad_beta | bad_guide), 1, 0)
+        bad_beta = v.active_next & ~dr.isfinite(beta_max)
+        carries = (beta_max != 0.0) & ~bad_beta
+        beta, alive = self._russian_roulette(beta_next, beta_max, eta, depth, v.active_next & carries, sampler)
+        n_bad = s.n_bad + dr.select(active & (bad | bad_beta | step.bad_guide), 1, 0)
         new = PathState(
-            ray=si.spawn_ray(wo), beta=beta_rr, eta=eta_next, depth=depth, L=L,
-            valid_ray=s.valid_ray | (active & si.is_valid() & ~null), prev_it=_interaction(si),
-            prev_pdf=pdf_wo, prev_delta=sampled_delta, active=alive, n_bad=n_bad)
+            ray=si.spawn_ray(step.wo), beta=beta, eta=eta, depth=depth, L=L,
+            valid_ray=s.valid_ray | (active & si.is_valid() & ~step.null), prev_it=_interaction(si),
+            prev_pdf=step.pdf, prev_delta=step.delta, active=alive, n_bad=n_bad)
+        return new, beta_next, carries
 
-        out = None
-        if collect:
-            # Training record at this vertex: guided (smooth BSDF, another bounce allowed), the sample
-            # was not a delta lobe and the path went on with a finite, non-zero throughput.
-            raw = dr.select(active, Le, 0.0)
-            out = dict(
-                emitted=emitted, emitted_raw=dr.select(_finite(raw), raw, 0.0), nee=nee_L,
-                record=guided & ~sampled_delta & (beta_max != 0.0) & ~bad_beta, p=si.p, n=si.sh_frame.n,
-                wi=si.to_world(si.wi), wo=wo, pdf=pdf_wo, bsdf_cos=f_wo, beta_next=beta_next)
-            # the light sample itself (PPG's kickstart splats it as a record of its own)
-            nee_sample = None if not self.nee else (
-                ds_em.d, dr.select(active_em & ~ds_em.delta, ds_em.pdf, 0.0), em_weight * ds_em.pdf * mis_em, f_em)
-            self._vertex_properties(out, si, bsdf, s.beta, nee_L, smooth & active & si.is_valid(),
-                                    (p_bsdf_wo, p_guide_wo) if self.guided else (bs.pdf, mi.Float(0.0)), nee_sample)
-        return new, out
+    def _russian_roulette(self, beta, beta_max, eta, depth, alive, sampler):
+        """Russian roulette as in path.cpp (one 1D draw): from ``rr_depth`` on, a lane survives with
+        probability min(max(beta)·eta², 0.95) and its throughput is divided by it. (beta, alive)."""
+        if not self.config.russian_roulette:
+            return beta, alive
+        rr_prob = dr.minimum(beta_max * dr.square(eta), 0.95)
+        rr_active = depth >= self.config.rr_depth
+        rr_continue = sampler.next_1d() < rr_prob
+        return dr.select(rr_active, beta * dr.rcp(rr_prob), beta), alive & (~rr_active | rr_continue)
 
-    def _vertex_properties(self, out, si, bsdf, beta, nee_L, query, pdfs, nee_sample=None):
-        """The optional record fields the guide asked for (Records), added to the bounce's outputs."""
-        wanted = self._record_fields()
-        if wanted & NEE_SAMPLE_FIELDS:
-            if nee_sample is None:  # no NEE in this pass
-                zero = dr.zeros(mi.Float, dr.width(si.p))
-                out["nee_wo"], out["nee_pdf"] = dr.zeros(mi.Vector3f, dr.width(si.p)), zero
-                out["nee_Li"], out["nee_bsdf_cos"] = mi.Spectrum(zero), mi.Spectrum(zero)
-            else:
-                d, pdf, Li, fcos = nee_sample
-                ok = (pdf > 0) & _finite(Li) & _finite(fcos) & dr.isfinite(pdf)
-                out["nee_wo"], out["nee_pdf"] = d, dr.select(ok, pdf, 0.0)
-                out["nee_Li"], out["nee_bsdf_cos"] = dr.select(ok, Li, 0.0), dr.select(ok, fcos, 0.0)
-        if "pdf_bsdf" in wanted or "pdf_guide" in wanted:
-            out["pdf_bsdf"], out["pdf_guide"] = pdfs
-        if "Ls_nee" in wanted:
-            out["Ls_nee"] = dr.select(beta > 0, nee_L / beta, 0.0)
-        need_next = bool(wanted & NEXT_VERTEX_FIELDS)
-        if need_next:
-            out["query"] = query
-        if need_next or "roughness" in wanted:
-            out["roughness"] = bsdf_roughness(bsdf, si, query)
-        if need_next or "albedo_diffuse" in wanted or "albedo_specular" in wanted:
-            out["albedo_diffuse"] = mi.Spectrum(bsdf.eval_diffuse_reflectance(si, query))
-            out["albedo_specular"] = mi.Spectrum(bsdf.eval_attribute("specular_reflectance", si, query))
+    def _record_outputs(self, records, s, v, Le, emitted, nee_L, light, mis_em, draw, step, beta_next, carries):
+        """This vertex's training outputs at full width: its contributions (for the records of the
+        vertices before it) and its own record, kept where the vertex was guided (smooth BSDF,
+        another bounce allowed), the sample was not a delta lobe and the path went on with a finite,
+        non-zero throughput; plus the optional fields the guide asked for."""
+        si, active = v.si, s.active
+        raw = dr.select(active, Le, 0.0)
+        out = dict(
+            emitted=emitted, emitted_raw=dr.select(_finite(raw), raw, 0.0), nee=nee_L,
+            record=v.guided & ~step.delta & carries, p=si.p, n=si.sh_frame.n,
+            wi=si.to_world(si.wi), wo=step.wo, pdf=step.pdf, bsdf_cos=step.f_wo, beta_next=beta_next)
+        # the light sample itself (PPG's kickstart splats it as a record of its own)
+        nee_sample = None if light is None else (
+            light.ds.d, dr.select(light.active & ~light.ds.delta, light.ds.pdf, 0.0),
+            light.weight * light.ds.pdf * mis_em, draw.f_em)
+        records.add_vertex_fields(out, si, v.bsdf, s.beta, nee_L, v.smooth & active & si.is_valid(),
+                                  (step.pdf_bsdf, step.pdf_guide), nee_sample)
+        return out
 
     def _guide_vertex(self, query, u2, wo_bsdf, wo_em, guided, evaluated, pick=None) -> GuideVertex:
         """Ask the guide; host guides get an evaluated, compacted batch of the lanes that need it."""
@@ -535,148 +592,6 @@ class Tracer:
         dr.eval(out)
         return out
 
-    # ------------------------------------------------------------------------------------------
-    # Training records
-    # ------------------------------------------------------------------------------------------
-    def _record_fields(self) -> set:
-        """Fields the guide asked for (a guide that declares none gets the basic ones)."""
-        return set(self.guide.record_fields) or set(BASIC_RECORD_FIELDS)
-
-    def _compress_records(self, out):
-        """Keep this bounce's per-lane contributions (full width) and its records (compacted).
-
-        Only the asked-for vertex fields are gathered; pdf and beta_next are always needed (Li, checks).
-        With ``next_*`` fields the vertex properties stay at full width, for the previous bounce's
-        records to gather by lane."""
-        idx = dr.compress(out["record"])
-        fields = {"lane": idx}
-        wanted = self._record_fields()
-        own = wanted & (RECORD_FIELDS - NEXT_VERTEX_FIELDS - {"Li", "bounce", "sample_index", "beta"})
-        for name in sorted(own | {"pdf", "beta_next"}):
-            x = out[name]
-            fields[name] = dr.gather(type(x), x, idx)
-        keep = ("emitted", "emitted_raw", "nee")
-        if wanted & NEXT_VERTEX_FIELDS:
-            keep += ("query", "p", "n", "roughness", "albedo_diffuse", "albedo_specular")
-        contrib = {k: out[k] for k in keep}
-        dr.eval(fields, contrib)
-        return contrib, fields
-
-    def _finish_records(self, bounces) -> Records:
-        """Li at a record of bounce k = (contributions registered after it) / throughput after it.
-
-        acc_k = E'_{k+1} + NEE_{k+1} + sum_{j >= k+2} (E_j + NEE_j), where E'_{k+1} is the emission at
-        the next vertex as ``record_target`` says: MIS-weighted as rendered, unweighted, or none.
-        NEE done at the record's own vertex belongs to its outgoing radiance and is never included.
-        Suffix sums are built back to front, so nothing is subtracted (no cancellation).
-        """
-        target = self.config.record_target
-        wanted = self._record_fields()
-        n_bounces = len(bounces)
-        zero = mi.Spectrum(0.0)
-        suffix = [zero] * (n_bounces + 2)  # suffix[j] = sum_{i >= j} (E_i + NEE_i)
-        for j in range(n_bounces - 1, -1, -1):
-            contrib, _ = bounces[j]
-            suffix[j] = suffix[j + 1] + contrib["emitted"] + contrib["nee"]
-            dr.eval(suffix[j])
-        parts = {name: [] for name in (wanted | {"Li"}) & RECORD_FIELDS}
-        counts = {"candidates": 0, "dropped_nonfinite": 0, "dropped_zero_pdf": 0}
-        for k in range(n_bounces):
-            _, f = bounces[k]
-            if dr.width(f["lane"]) == 0:
-                continue
-            if k + 1 < n_bounces:
-                nxt, _ = bounces[k + 1]
-                first = {"weighted": nxt["emitted"], "full": nxt["emitted_raw"], "indirect": zero}[target]
-                acc = first + nxt["nee"] + suffix[k + 2]
-            else:
-                acc = zero
-            acc = dr.gather(mi.Spectrum, acc, f["lane"]) if dr.width(acc) > 1 else mi.Spectrum(acc)
-            beta = f["beta_next"]
-            Li = dr.select(beta > 0, acc / beta, 0.0)
-            extra = {"beta": beta}
-            if wanted & NEXT_VERTEX_FIELDS:
-                extra.update(self._next_vertex(bounces[k + 1][0] if k + 1 < n_bounces else None, f["lane"],
-                                               target, beta))
-            keep = _finite(Li) & dr.isfinite(f["pdf"]) & (f["pdf"] > 0)
-            counts["candidates"] += dr.width(f["lane"])
-            counts["dropped_nonfinite"] += int(dr.count(~_finite(Li) | ~dr.isfinite(f["pdf"]))[0])
-            counts["dropped_zero_pdf"] += int(dr.count(dr.isfinite(f["pdf"]) & (f["pdf"] <= 0))[0])
-            sel = dr.compress(keep)
-            values = {"Li": Li, "bounce": dr.full(mi.UInt32, k, dr.width(f["lane"])), "sample_index": f["lane"],
-                      **extra, **{name: f[name] for name in wanted & f.keys()}}
-            for name in parts:
-                x = values[name]
-                parts[name].append(dr.gather(type(x), x, sel))
-        rec = Records(counts=counts)
-        size = 0
-        for name, chunks in parts.items():
-            if not chunks:
-                continue
-            merged = chunks[0] if len(chunks) == 1 else _concat(chunks)
-            dr.eval(merged)
-            setattr(rec, name, merged)
-            size = dr.width(merged)
-        rec.size = size
-        counts["kept"] = size
-        return rec
-
-
-    @staticmethod
-    def _next_vertex(nxt, lane, target, beta) -> dict:
-        """``next_*`` record fields: the vertex each record's ray reached, gathered by lane."""
-        m = dr.width(lane)
-        if nxt is None:  # the path loop ended with this bounce: no next vertex was traced
-            zero3 = dr.zeros(mi.Vector3f, m)
-            return {"next_query": dr.zeros(mi.Bool, m), "next_p": zero3, "next_n": zero3,
-                    "next_roughness": dr.zeros(mi.Float, m), "next_albedo_diffuse": dr.zeros(mi.Spectrum, m),
-                    "next_albedo_specular": dr.zeros(mi.Spectrum, m), "next_Le": dr.zeros(mi.Spectrum, m)}
-        take = lambda x: dr.gather(type(x), x, lane)  # noqa: E731
-        first = {"weighted": nxt["emitted"], "full": nxt["emitted_raw"]}.get(target)
-        Le = dr.zeros(mi.Spectrum, m) if first is None else take(first)
-        return {"next_query": take(nxt["query"]), "next_p": mi.Vector3f(take(nxt["p"])), "next_n": take(nxt["n"]),
-                "next_roughness": take(nxt["roughness"]), "next_albedo_diffuse": take(nxt["albedo_diffuse"]),
-                "next_albedo_specular": take(nxt["albedo_specular"]),
-                "next_Le": dr.select(beta > 0, Le / beta, 0.0)}
-
-
-class LaneRNG:
-    """Per-lane PCG32 streams with the sampler interface the bounce body uses (``next_1d``/``next_2d``).
-
-    Stream of lane i is selected by its sample index, its start state by the pass's salt, so lanes
-    stay independent after gathers and passes with different seeds differ."""
-
-    def __init__(self, index, salt, rng=None):
-        if rng is None:
-            seed = mi.UInt64(dr.reinterpret_array(mi.UInt32, salt)) * 0x9E3779B97F4A7C15
-            rng = mi.PCG32(dr.width(index), initstate=seed, initseq=mi.UInt64(index))
-        self.rng = rng
-
-    def next_1d(self):
-        return self.rng.next_float32()
-
-    def next_2d(self):
-        return mi.Point2f(self.rng.next_float32(), self.rng.next_float32())
-
-    def gather(self, idx):
-        return LaneRNG(None, None, dr.gather(mi.PCG32, self.rng, idx))
-
-    DRJIT_STRUCT = {"rng": mi.PCG32}
-
-
-def _concat(chunks):
-    """Concatenate Dr.Jit arrays of one type along the lane axis."""
-    t = type(chunks[0])
-    if dr.depth_v(t) > 1:
-        return t(*[_concat([c[i] for c in chunks]) for i in range(len(chunks[0]))])
-    out = dr.empty(t, sum(dr.width(c) for c in chunks))
-    offset = 0
-    for c in chunks:
-        w = dr.width(c)
-        dr.scatter(out, c, dr.arange(mi.UInt32, w) + offset)
-        offset += w
-    return out
-
 
 def native_render(scene, max_depth: int, spp: int, seed: int = 0, rr_depth: int = 5) -> np.ndarray:
     """Mitsuba's own ``path`` integrator at the same depth (the reference estimator)."""
@@ -686,7 +601,8 @@ def native_render(scene, max_depth: int, spp: int, seed: int = 0, rr_depth: int 
 
 
 def tracer_config_dict(config: TracerConfig) -> dict:
-    """Effective tracer settings, as written beside every result (pitfalls G7)."""
+    """Effective tracer settings, as written beside every result: every result must carry the settings
+    actually in force, or it cannot be reproduced or compared with another."""
     d = dataclasses.asdict(config)
     d["mitsuba_max_depth"] = config.max_depth
     return d

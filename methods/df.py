@@ -4,9 +4,9 @@ EGSR 2025), with its neural radiance cache (NRC); registry names ``df-n`` (neare
 The guide factorises the world-space directional density on DF's equal-area square
 (``u = (1 - z)/2``, ``v = phi/(2 pi)``, ``pdf_omega = p(u, v)/(4 pi)``) into a marginal over u (16
 bins, the θ-network) and a conditional over v given u (32 bins, the φ-network), each a dense feature
-grid plus a bias-free MLP (``methods/df_core.py`` holds the networks, 1-D pdfs, samplers, encodings,
-masked Adam and EMA). This module is the guide: the tracer contract, training records to targets
-(the NRC rewrite), batching and the schedule.
+grid plus a bias-free MLP (``methods/df_core.py`` holds the networks, losses and trainers; 1-D pdfs,
+encodings, masked Adam and the EMA come from ``methods/blocks``). This module is the guide: the
+tracer contract, training records to targets (the NRC rewrite), batching and the schedule.
 
 Per vertex (a host guide: PyTorch on compacted batches of the wavefront's live smooth lanes). DF's
 alpha is constant, so the tracer draws the strategy first and passes ``pick``; the θ-network runs once,
@@ -58,6 +58,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from methods.blocks.sphere import dir_to_square_theta_torch
+from methods.blocks.batches import batch_plan, nrc_batch_plan
 from methods.base import NEXT_VERTEX_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, UpdateResult
 
 INTERPOLATIONS = ("linear", "nearest")
@@ -129,31 +131,6 @@ class DFConfig(GuideConfig):
                     "reference_pixels", "max_train_depth"):
             if int(getattr(self, key)) < 1:
                 raise ConfigError(f"{key} must be >= 1, got {getattr(self, key)}")
-
-
-def batch_plan(n: int, batch: int, min_batch: int, max_steps: int) -> list[int]:
-    """DF's per-frame batches: full batches, the last one partial and rounded down to a
-    multiple of 128, at most ``max_steps``, stopping at the first batch below ``min_batch``."""
-    sizes = []
-    batch = max(batch - batch % 128, 128)   # a scaled batch stays a multiple of 128, as DF's 393,216
-    left = min(n, batch * max_steps)
-    while left > 0 and len(sizes) < max_steps:
-        b = min(batch, left)
-        b -= b % 128
-        if b < min_batch or b <= 0:
-            break
-        sizes.append(b)
-        left -= b
-    return sizes
-
-
-def nrc_batch_plan(n: int, cap: int, min_batch: int, min_steps: int) -> list[int]:
-    """The NRC's disjoint chunks: n_b = max(n // cap + 1, min_steps), b = min(n // n_b, cap)
-    rounded down to 128; nothing when b < min_batch."""
-    n_b = max(n // cap + 1, min_steps)
-    b = min(n // n_b, cap)
-    b -= b % 128
-    return [b] * n_b if b >= min_batch and b > 0 else []
 
 
 def rewrite_targets(bsdf_cos, Li, next_Le, next_query, S_own, S_next, clamp_negative=True):
@@ -417,7 +394,7 @@ class DistributionFactorization(Guide):
                                c.nrc_clamp_negative)
 
     def _df_steps(self, b, F, spp):
-        torch, c, core = self.torch, self.config, self.core
+        torch, c = self.torch, self.config
         n = F.shape[0]
         sizes = batch_plan(n // spp, int(c.batch * self.scale), max(int(c.min_batch * self.scale), 1),
                            c.steps_per_frame) * spp
@@ -428,7 +405,7 @@ class DistributionFactorization(Guide):
             order = torch.randperm(n, generator=self.generator)[:total].to(self.device)
         else:
             order = torch.arange(total, device=self.device)
-        u, v = core.sphere_to_square(b["wo"])
+        u, v = dir_to_square_theta_torch(b["wo"])
         aux = self._aux(b["n"], b["roughness"])
         pos = self._position(b["p"])
         u_cond = self.trainer.net.u_condition(u, c.interpolation)

@@ -119,7 +119,7 @@ def square_grid(nu=256, nv=512):
 def cell_probabilities(g, p, n, wi, bins_u=16, bins_v=32, per_bin=1024):
     """Probability of each (u, v) cell under the guide: the v-integral exactly (the conditional's
     CDF), the u-integral by quadrature fine enough for the triangle wave's 1/1024 period in u."""
-    from methods import df_core as core
+    from methods.blocks import density1d as core
     mode, k = g.config.interpolation, bins_u * per_bin
     U = (torch.arange(k, dtype=torch.float32) + 0.5) / k
     T = lambda a: torch.as_tensor(np.repeat(np.asarray(a, np.float32)[None], k, 0))  # noqa: E731

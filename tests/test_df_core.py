@@ -10,6 +10,7 @@ import torch
 from scipy import stats
 
 from methods import df_core as df
+from methods.blocks import density1d, encodings, sphere, training
 
 MODES = ("nearest", "linear")
 
@@ -48,23 +49,23 @@ def test_mapping_round_trips_and_poles():
     g = torch.Generator().manual_seed(0)
     d = torch.randn(100000, 3, generator=g)
     d = d / d.norm(dim=1, keepdim=True)
-    u, v = df.sphere_to_square(d)
+    u, v = sphere.dir_to_square_theta_torch(d)
     assert torch.all((u >= 0) & (u <= 1) & (v >= 0) & (v < 1))
-    err = (df.square_to_sphere(u, v) - d).abs().max(dim=1).values
+    err = (sphere.square_to_dir_theta_torch(u, v) - d).abs().max(dim=1).values
     assert err[d[:, 2].abs() < 0.999].max() < 4e-6
     assert err.max() < 1e-4          # near the poles u = (1 - z)/2 itself is quantised in float32
     u0, v0 = torch.rand(100000, generator=g), torch.rand(100000, generator=g)
-    u1, v1 = df.sphere_to_square(df.square_to_sphere(u0, v0))
+    u1, v1 = sphere.dir_to_square_theta_torch(sphere.square_to_dir_theta_torch(u0, v0))
     assert torch.allclose(u1, u0, atol=1e-6)
     dv = torch.remainder(v1 - v0 + 0.5, 1.0) - 0.5                      # periodic difference
     keep = (u0 > 1e-3) & (u0 < 1 - 1e-3)                                 # v is meaningless at the poles
     assert dv[keep].abs().max() < 1e-5
-    assert torch.allclose(df.square_to_sphere(torch.zeros(1), torch.tensor([0.3])),
+    assert torch.allclose(sphere.square_to_dir_theta_torch(torch.zeros(1), torch.tensor([0.3])),
                           torch.tensor([[0.0, 0.0, 1.0]]))               # u = 0 is +z
-    assert torch.allclose(df.square_to_sphere(torch.ones(1), torch.tensor([0.3])),
+    assert torch.allclose(sphere.square_to_dir_theta_torch(torch.ones(1), torch.tensor([0.3])),
                           torch.tensor([[0.0, 0.0, -1.0]]), atol=1e-6)
     # v = atan2(y, x)/(2 pi) wrapped: the -y side maps to v > 1/2
-    assert abs(df.sphere_to_square(torch.tensor([[0.0, -1.0, 0.0]]))[1].item() - 0.75) < 1e-6
+    assert abs(sphere.dir_to_square_theta_torch(torch.tensor([[0.0, -1.0, 0.0]]))[1].item() - 0.75) < 1e-6
 
 
 def test_equal_area_jacobian_is_four_pi():
@@ -73,13 +74,13 @@ def test_equal_area_jacobian_is_four_pi():
     u = torch.rand(4096, generator=g, dtype=torch.float64) * 0.98 + 0.01
     v = torch.rand(4096, generator=g, dtype=torch.float64)
     h = 1e-6
-    du = (df.square_to_sphere(u + h, v) - df.square_to_sphere(u - h, v)) / (2 * h)
-    dv = (df.square_to_sphere(u, v + h) - df.square_to_sphere(u, v - h)) / (2 * h)
+    du = (sphere.square_to_dir_theta_torch(u + h, v) - sphere.square_to_dir_theta_torch(u - h, v)) / (2 * h)
+    dv = (sphere.square_to_dir_theta_torch(u, v + h) - sphere.square_to_dir_theta_torch(u, v - h)) / (2 * h)
     jac = torch.linalg.cross(du, dv).norm(dim=1)
     assert torch.allclose(jac, torch.full_like(jac, 4 * math.pi), rtol=1e-6)
-    assert df.INV_FOUR_PI == pytest.approx(1 / (4 * math.pi))
+    assert sphere.SQUARE_TO_SOLID_ANGLE == pytest.approx(1 / (4 * math.pi))
     # uniform square -> uniform sphere: moments
-    d = df.square_to_sphere(torch.rand(2 ** 18, generator=g), torch.rand(2 ** 18, generator=g))
+    d = sphere.square_to_dir_theta_torch(torch.rand(2 ** 18, generator=g), torch.rand(2 ** 18, generator=g))
     assert torch.allclose(d.mean(0), torch.zeros(3), atol=5e-3)
     assert torch.allclose((d * d).mean(0), torch.full((3,), 1 / 3), atol=5e-3)
 
@@ -91,34 +92,34 @@ def test_pdf_integrates_to_one(mode, n):
     gen = torch.Generator().manual_seed(n)
     t = (torch.arange(100000, dtype=torch.float64) + 0.5) / 100000          # 1e5-point midpoint rule
     for name, z in logit_cases(n, gen).items():
-        P = df.bin_densities(z[None])
+        P = density1d.bin_densities(z[None])
         assert abs(P.sum().item() / n - 1) < 1e-12
-        exact = df._segment_masses(P, mode).sum().item()
+        exact = density1d._segment_masses(P, mode).sum().item()
         assert abs(exact - 1) < 1e-6, (name, exact)
-        P32 = df.bin_densities(z[None].float())
-        assert abs(df._segment_masses(P32, mode).sum().item() - 1) < 1e-6, name
-        quad = df.pdf_1d(P.expand(t.numel(), -1), t, mode).mean().item()
+        P32 = density1d.bin_densities(z[None].float())
+        assert abs(density1d._segment_masses(P32, mode).sum().item() - 1) < 1e-6, name
+        quad = density1d.pdf_1d(P.expand(t.numel(), -1), t, mode).mean().item()
         assert abs(quad - 1) < 1e-6, (name, quad)
-        assert abs(df.cdf_1d(P, torch.ones(1, dtype=torch.float64), mode).item() - 1) < 1e-12
+        assert abs(density1d.cdf_1d(P, torch.ones(1, dtype=torch.float64), mode).item() - 1) < 1e-12
 
 
 def test_linear_has_flat_half_bins_and_nearest_is_piecewise_constant():
     n = 16
-    P = df.bin_densities(torch.randn(1, n, generator=torch.Generator().manual_seed(2), dtype=torch.float64))
+    P = density1d.bin_densities(torch.randn(1, n, generator=torch.Generator().manual_seed(2), dtype=torch.float64))
     lo = torch.linspace(0, 0.5 / n, 101, dtype=torch.float64)
     hi = torch.linspace(1 - 0.5 / n, 1, 101, dtype=torch.float64)
-    assert torch.allclose(df.pdf_1d(P.expand(101, -1), lo, "linear"), P[0, 0].expand(101))
-    assert torch.allclose(df.pdf_1d(P.expand(101, -1), hi, "linear"), P[0, -1].expand(101))
+    assert torch.allclose(density1d.pdf_1d(P.expand(101, -1), lo, "linear"), P[0, 0].expand(101))
+    assert torch.allclose(density1d.pdf_1d(P.expand(101, -1), hi, "linear"), P[0, -1].expand(101))
     # linear at bin centres = bin values, midway between centres = the mean of the neighbours
     c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
-    assert torch.allclose(df.pdf_1d(P.expand(n, -1), c, "linear"), P[0])
+    assert torch.allclose(density1d.pdf_1d(P.expand(n, -1), c, "linear"), P[0])
     mid = torch.arange(1, n, dtype=torch.float64) / n
-    assert torch.allclose(df.pdf_1d(P.expand(n - 1, -1), mid, "linear"), 0.5 * (P[0, :-1] + P[0, 1:]))
+    assert torch.allclose(density1d.pdf_1d(P.expand(n - 1, -1), mid, "linear"), 0.5 * (P[0, :-1] + P[0, 1:]))
     # no wrap at the seam: the two ends are independent
     assert not torch.isclose(P[0, 0], P[0, -1])
     t = torch.rand(1000, dtype=torch.float64)
     ref = P[0, (t * n).long().clamp(max=n - 1)]
-    assert torch.equal(df.pdf_1d(P.expand(1000, -1), t, "nearest"), ref)
+    assert torch.equal(density1d.pdf_1d(P.expand(1000, -1), t, "nearest"), ref)
 
 
 # ---- sampling -----------------------------------------------------------------------------------------
@@ -131,13 +132,13 @@ def test_inversion_hits_the_cdf(mode):
     xi = torch.cat([torch.zeros(1), torch.tensor([1 - 2 ** -24, 1 - 2 ** -20, 0.5]),
                     torch.rand(100000 - 4, generator=gen)])
     for name, z in cases.items():
-        P = df.bin_densities(z[None]).expand(xi.numel(), -1)
-        t, pdf = df.sample_1d(P, xi, mode)
+        P = density1d.bin_densities(z[None]).expand(xi.numel(), -1)
+        t, pdf = density1d.sample_1d(P, xi, mode)
         assert torch.all((t >= 0) & (t <= 1 - 1e-5)), name
-        assert torch.equal(pdf, df.pdf_1d(P, t, mode)), name
+        assert torch.equal(pdf, density1d.pdf_1d(P, t, mode)), name
         P64 = P[:1].double()
-        cdf = df.cdf_1d(P64.expand(xi.numel(), -1), t.double(), mode)
-        cap = df.cdf_1d(P64, torch.tensor([1 - 1e-5], dtype=torch.float64), mode).item()
+        cdf = density1d.cdf_1d(P64.expand(xi.numel(), -1), t.double(), mode)
+        cap = density1d.cdf_1d(P64, torch.tensor([1 - 1e-5], dtype=torch.float64), mode).item()
         want = torch.minimum(xi.double(), torch.tensor(cap, dtype=torch.float64))
         err = (cdf - want).abs().max().item()
         assert err < 1e-5, (name, err)
@@ -151,10 +152,10 @@ def test_sampling_chi2_against_segment_masses(mode):
     n, m = 16, 2 ** 20
     gen = torch.Generator().manual_seed(4)
     for z in (torch.randn(n, generator=gen), zero_gaps(n)):
-        P = df.bin_densities(z[None])
-        t, _ = df.sample_1d(P.expand(m, -1), torch.rand(m, generator=gen), mode)
+        P = density1d.bin_densities(z[None])
+        t, _ = density1d.sample_1d(P.expand(m, -1), torch.rand(m, generator=gen), mode)
         # segments, each split in 4 sub-intervals: tests the choice and the within-segment inversion
-        mass = df._segment_masses(P.double(), mode)[0]
+        mass = density1d._segment_masses(P.double(), mode)[0]
         starts = torch.cat([torch.zeros(1, dtype=torch.float64), torch.cumsum(mass, 0)[:-1]])
         seg_edges = (torch.arange(n + 1, dtype=torch.float64) / n if mode == "nearest" else
                      torch.cat([torch.zeros(1), (torch.arange(n, dtype=torch.float64) + 0.5) / n,
@@ -162,7 +163,7 @@ def test_sampling_chi2_against_segment_masses(mode):
         edges = torch.cat([torch.lerp(seg_edges[:-1, None], seg_edges[1:, None],
                                       torch.linspace(0, 1, 5, dtype=torch.float64)[None, :-1]).reshape(-1),
                            torch.ones(1, dtype=torch.float64)])
-        cdf = df.cdf_1d(P.double().expand(edges.numel(), -1), edges, mode)
+        cdf = density1d.cdf_1d(P.double().expand(edges.numel(), -1), edges, mode)
         expected = (cdf[1:] - cdf[:-1]).numpy() * m
         observed = np.histogram(t.double().numpy(), bins=edges.numpy())[0]
         assert chi2_pvalue(observed, expected) > 1e-3
@@ -173,7 +174,7 @@ def test_sampling_chi2_against_segment_masses(mode):
 def test_sampling_is_differentiable_in_P():
     z = torch.randn(8, 16, requires_grad=True)
     for mode in MODES:
-        t, pdf = df.sample_1d(df.bin_densities(z), torch.rand(8), mode)
+        t, pdf = density1d.sample_1d(density1d.bin_densities(z), torch.rand(8), mode)
         (t.sum() + pdf.sum()).backward()
         assert z.grad is not None and torch.isfinite(z.grad).all()
         z.grad = None
@@ -194,28 +195,28 @@ def u_cond_of(u, mode):
 @pytest.mark.parametrize("mode", MODES)
 def test_joint_density_normalised_and_sequential_sampler_chi2(mode):
     gen = torch.Generator().manual_seed(5)
-    P_theta = df.bin_densities(1.5 * torch.randn(1, 16, generator=gen, dtype=torch.float64))
+    P_theta = density1d.bin_densities(1.5 * torch.randn(1, 16, generator=gen, dtype=torch.float64))
     # ∫∫ p du dv by a 1024 x 1024 midpoint rule
     k = 1024
     g = (torch.arange(k, dtype=torch.float64) + 0.5) / k
     uu, vv = torch.meshgrid(g, g, indexing="ij")
     uu, vv = uu.reshape(-1), vv.reshape(-1)
-    P_phi = df.bin_densities(synthetic_conditional(u_cond_of(uu, mode)))
-    joint = df.pdf_1d(P_theta.expand(uu.numel(), -1), uu, mode) * df.pdf_1d(P_phi, vv, mode)
+    P_phi = density1d.bin_densities(synthetic_conditional(u_cond_of(uu, mode)))
+    joint = density1d.pdf_1d(P_theta.expand(uu.numel(), -1), uu, mode) * density1d.pdf_1d(P_phi, vv, mode)
     assert abs(joint.mean().item() - 1) < 1e-4
     # sequential sampling, binned in 32 x 64 cells; expected masses from the same quadrature
     m = 2 ** 20
     Pt = P_theta.float().expand(m, -1)
-    u, pu = df.sample_1d(Pt, torch.rand(m, generator=gen), mode)
-    Pp = df.bin_densities(synthetic_conditional(u_cond_of(u, mode)))
-    v, pv = df.sample_1d(Pp, torch.rand(m, generator=gen), mode)
+    u, pu = density1d.sample_1d(Pt, torch.rand(m, generator=gen), mode)
+    Pp = density1d.bin_densities(synthetic_conditional(u_cond_of(u, mode)))
+    v, pv = density1d.sample_1d(Pp, torch.rand(m, generator=gen), mode)
     cells = ((u * 32).long().clamp(max=31) * 64 + (v * 64).long().clamp(max=63)).numpy()
     observed = np.bincount(cells, minlength=32 * 64)
     expected = joint.reshape(32, k // 32, 64, k // 64).mean(dim=(1, 3)).reshape(-1).numpy() / (32 * 64) * m
     assert chi2_pvalue(observed, expected) > 1e-3
     # the pdf returned while sampling equals the pdf recomputed at (u, v)
-    Pp2 = df.bin_densities(synthetic_conditional(u_cond_of(u, mode)))
-    assert torch.equal(pu * pv, df.pdf_1d(Pt, u, mode) * df.pdf_1d(Pp2, v, mode))
+    Pp2 = density1d.bin_densities(synthetic_conditional(u_cond_of(u, mode)))
+    assert torch.equal(pu * pv, density1d.pdf_1d(Pt, u, mode) * density1d.pdf_1d(Pp2, v, mode))
 
 
 def random_network(seed=0, scale=3.0):
@@ -245,11 +246,11 @@ def cell_masses(net, mode, nu_cells=16, nv_cells=32, per_cell=512):
     theta_logits, feat = net.theta_logits_and_phi_features(pos, wi, aux)
     nu = nu_cells * per_cell
     u = (torch.arange(nu, dtype=torch.float64) + 0.5) / nu
-    P_theta = df.bin_densities(theta_logits.double()).expand(nu, -1)
-    P_phi = df.bin_densities(net.phi_logits(feat.expand(nu, -1), net.u_condition(u.float(), mode)).double())
+    P_theta = density1d.bin_densities(theta_logits.double()).expand(nu, -1)
+    P_phi = density1d.bin_densities(net.phi_logits(feat.expand(nu, -1), net.u_condition(u.float(), mode)).double())
     edges = torch.arange(nv_cells + 1, dtype=torch.float64) / nv_cells
-    cdf = df.cdf_1d(P_phi.repeat_interleave(nv_cells + 1, 0), edges.repeat(nu), mode).view(nu, -1)
-    joint = df.pdf_1d(P_theta, u, mode)[:, None] * (cdf[:, 1:] - cdf[:, :-1])         # (nu, nv_cells)
+    cdf = density1d.cdf_1d(P_phi.repeat_interleave(nv_cells + 1, 0), edges.repeat(nu), mode).view(nu, -1)
+    joint = density1d.pdf_1d(P_theta, u, mode)[:, None] * (cdf[:, 1:] - cdf[:, :-1])         # (nu, nv_cells)
     return joint.view(nu_cells, per_cell, nv_cells).mean(1) / nu_cells
 
 
@@ -266,7 +267,7 @@ def test_network_guide_chi2_on_the_sphere(mode):
         wo, q, u, v = df.guide_sample(net, pos, wi, aux, torch.rand(m, generator=gen),
                                       torch.rand(m, generator=gen), mode)
         assert torch.allclose(wo.norm(dim=1), torch.ones(m), atol=1e-5)
-        uu, vv = df.sphere_to_square(wo)
+        uu, vv = sphere.dir_to_square_theta_torch(wo)
         cells = ((uu * 16).long().clamp(max=15) * 32 + (vv * 32).long().clamp(max=31)).numpy()
         observed = np.bincount(cells, minlength=512)
         expected = cell_masses(net, mode).reshape(-1).numpy()
@@ -277,8 +278,8 @@ def test_network_guide_chi2_on_the_sphere(mode):
         close = torch.isclose(q, q2, rtol=1e-4)
         assert close.float().mean() > 1 - 1e-4                       # DF-N: u on a bin edge may round across
         lt, feat = net.theta_logits_and_phi_features(pos[:1], wi[:1], aux[:1])
-        P_phi = df.bin_densities(net.phi_logits(feat.expand(m, -1), net.u_condition(u, mode)))
-        q3 = df.pdf_1d(df.bin_densities(lt).expand(m, -1), u, mode) * df.pdf_1d(P_phi, v, mode) / (4 * math.pi)
+        P_phi = density1d.bin_densities(net.phi_logits(feat.expand(m, -1), net.u_condition(u, mode)))
+        q3 = density1d.pdf_1d(density1d.bin_densities(lt).expand(m, -1), u, mode) * density1d.pdf_1d(P_phi, v, mode) / (4 * math.pi)
         assert torch.allclose(q, q3, rtol=1e-5)
 
 
@@ -309,7 +310,7 @@ def test_guide_vertex_bsdf_lanes_use_the_bsdf_u(mode):
 
 # ---- encodings -----------------------------------------------------------------------------------
 def test_dense_grid_geometry():
-    g = df.DenseGrid()
+    g = encodings.DenseGrid()
     assert g.resolutions == [8, 12, 16, 23, 32, 44, 62, 87]
     assert g.n_entries == 1_033_288
     assert all(s % 8 == 0 and s >= r ** 3 for s, r in zip(g.level_sizes, g.resolutions))
@@ -341,14 +342,14 @@ def naive_grid(grid, x, wrap=True):
 
 def test_dense_grid_matches_naive_reference_including_wrap():
     torch.manual_seed(0)
-    grid = df.DenseGrid()
+    grid = encodings.DenseGrid()
     with torch.no_grad():
         grid.table.uniform_(-1, 1)
     x = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [1.0, 0.3, 0.999], [0.5, 0.5, 0.5],
                       [(3 - 0.5) / 7, (5 - 0.5) / 7, 0.2]] + torch.rand(5, 3).tolist())
     out = grid(x).double()
     assert torch.allclose(out, naive_grid(grid, x), atol=1e-5)
-    clamped = df.DenseGrid(wrap=False)
+    clamped = encodings.DenseGrid(wrap=False)
     with torch.no_grad():
         clamped.table.copy_(grid.table)
     assert torch.allclose(clamped(x).double(), naive_grid(clamped, x, wrap=False), atol=1e-5)
@@ -366,7 +367,7 @@ def test_dense_grid_matches_naive_reference_including_wrap():
 
 def test_dense_grid_gradient_goes_into_the_table():
     torch.manual_seed(1)
-    grid = df.DenseGrid(levels=3)
+    grid = encodings.DenseGrid(levels=3)
     x = torch.rand(64, 3)
     gout = torch.randn(64, grid.n_output_dims)
     (grid(x) * gout).sum().backward()
@@ -383,7 +384,7 @@ def test_dense_grid_gradient_goes_into_the_table():
 
 def test_triangle_wave_values():
     u = torch.tensor([0.0, 0.5, 0.3])
-    f = df.triangle_wave(u, 12)
+    f = encodings.triangle_wave(u, 12)
     assert f.shape == (3, 12)
     # u = 0: s_j = j/4 -> 1, 0, -1, 0, 1, ...
     assert torch.allclose(f[0, :5], torch.tensor([1.0, 0.0, -1.0, 0.0, 1.0]))
@@ -397,12 +398,12 @@ def test_one_blob_values_and_sum():
     # t = 0.5: the kernel covers bins 1 and 2 exactly; t = 0.125: K(0.5) = 0.896484375 by hand,
     # 0.103515625 leaks into bin 1 and, wrapped, into bin 3
     x = torch.tensor([[0.5, 0.125, 0.0]])
-    ob = df.one_blob(x, 4).reshape(3, 4)
+    ob = encodings.one_blob(x, 4).reshape(3, 4)
     assert torch.allclose(ob[0], torch.tensor([0.0, 0.5, 0.5, 0.0]), atol=1e-7)
     assert torch.allclose(ob[1], torch.tensor([0.79296875, 0.103515625, 0.0, 0.103515625]), atol=1e-6)
     assert torch.allclose(ob[2], torch.tensor([0.5, 0.0, 0.0, 0.5]), atol=1e-7)    # t = 0 wraps half
     r = torch.cat([torch.rand(1000, 6), torch.tensor([[0.0, 1.0, 0.25, 0.75, 1e-7, 1 - 1e-7]])])
-    ob = df.one_blob(r, 4)
+    ob = encodings.one_blob(r, 4)
     assert ob.shape == (1001, 24)
     assert torch.allclose(ob.reshape(-1, 6, 4).sum(-1), torch.ones(1001, 6), atol=1e-6)
     assert ob.min() >= 0
@@ -420,20 +421,20 @@ def test_spherical_harmonics_band0_signs_and_orthonormality():
     g = torch.Generator().manual_seed(10)
     d = torch.randn(2 ** 19, 3, generator=g, dtype=torch.float64)
     d = d / d.norm(dim=1, keepdim=True)
-    sh = df.spherical_harmonics_deg4(d)
+    sh = encodings.spherical_harmonics_deg4(d)
     assert sh.shape == (2 ** 19, 16)
     assert torch.allclose(sh[:, 0], torch.full_like(sh[:, 0], 0.5 / math.sqrt(math.pi)))
     gram = 4 * math.pi * sh.T @ sh / d.shape[0]
     assert (gram - torch.eye(16, dtype=torch.float64)).abs().max() < 0.03
     c1 = math.sqrt(3) / (2 * math.sqrt(math.pi))
-    e = df.spherical_harmonics_deg4(torch.eye(3, dtype=torch.float64))
+    e = encodings.spherical_harmonics_deg4(torch.eye(3, dtype=torch.float64))
     assert torch.allclose(e[:, 1:4], torch.tensor([[0, 0, -c1], [-c1, 0, 0], [0, c1, 0]], dtype=torch.float64))
     assert e[2, 6] == pytest.approx(math.sqrt(5) / (2 * math.sqrt(math.pi)))     # (3z^2 - 1) at +z
     assert e[2, 12] == pytest.approx(2 * math.sqrt(7) / (4 * math.sqrt(math.pi)))
 
 
 def test_frequency_encoding_values():
-    f = df.frequency_encoding(torch.tensor([[0.25, 0.0, 1.0]]), 12)
+    f = encodings.frequency_encoding(torch.tensor([[0.25, 0.0, 1.0]]), 12)
     assert f.shape == (1, 72)
     f = f.reshape(3, 12, 2)
     assert torch.allclose(f[0, 0], torch.tensor([math.sin(math.pi / 4), math.cos(math.pi / 4)]))
@@ -489,13 +490,13 @@ def test_loss_gradient_matches_finite_differences(mode):
     p = torch.rand(b, generator=g, dtype=torch.float64) + 0.1
 
     def loss(zt, zp):
-        return df.df_loss(df.pdf_1d(df.bin_densities(zt), u, mode), df.pdf_1d(df.bin_densities(zp), v, mode), F, p)
+        return df.df_loss(density1d.pdf_1d(density1d.bin_densities(zt), u, mode), density1d.pdf_1d(density1d.bin_densities(zp), v, mode), F, p)
 
     def losses(zt, zp):
         """The loss of K perturbed copies at once: zt (K, b, 16), zp (K, b, 32) -> (K,)."""
         k = zt.shape[0]
-        qt = df.pdf_1d(df.bin_densities(zt.reshape(-1, 16)), u.repeat(k), mode).view(k, b)
-        qp = df.pdf_1d(df.bin_densities(zp.reshape(-1, 32)), v.repeat(k), mode).view(k, b)
+        qt = density1d.pdf_1d(density1d.bin_densities(zt.reshape(-1, 16)), u.repeat(k), mode).view(k, b)
+        qp = density1d.pdf_1d(density1d.bin_densities(zp.reshape(-1, 32)), v.repeat(k), mode).view(k, b)
         return torch.mean(-(F / (p + 1e-5)) * torch.log(qt * qp + 1e-5), dim=1)
     loss(zt, zp).backward()
     h = 1e-6
@@ -512,13 +513,13 @@ def test_loss_gradient_matches_finite_differences(mode):
                                     eps=1e-6, atol=1e-7, fast_mode=True)
     # the density passes gradient to one bin (nearest) or two neighbouring bins (linear, edge bin only in
     # the flat half bins)
-    P = df.bin_densities(zt.detach()).requires_grad_(True)
-    df.pdf_1d(P, u, mode).sum().backward()
+    P = density1d.bin_densities(zt.detach()).requires_grad_(True)
+    density1d.pdf_1d(P, u, mode).sum().backward()
     nz = (P.grad != 0).sum(1)
     assert nz[0] == 1 and nz[1] == 1
     assert torch.all(nz[2:] == (1 if mode == "nearest" else 2))
-    expected = torch.mean(-(F / (p + 1e-5)) * torch.log(df.pdf_1d(df.bin_densities(zt), u, mode)
-                                                          * df.pdf_1d(df.bin_densities(zp), v, mode) + 1e-5))
+    expected = torch.mean(-(F / (p + 1e-5)) * torch.log(density1d.pdf_1d(density1d.bin_densities(zt), u, mode)
+                                                          * density1d.pdf_1d(density1d.bin_densities(zp), v, mode) + 1e-5))
     assert torch.allclose(loss(zt, zp), expected)
 
 
@@ -541,7 +542,7 @@ def test_training_on_a_fixed_target_lowers_the_kl(mode):
     su = (torch.arange(nu * sub) + 0.5) / (nu * sub)
     sv = (torch.arange(nv * sub) + 0.5) / (nv * sub)
     su, sv = [a.reshape(-1) for a in torch.meshgrid(su, sv, indexing="ij")]
-    f = product_lobe(df.square_to_sphere(su, sv)).double().view(nu, sub, nv, sub).mean((1, 3))
+    f = product_lobe(sphere.square_to_dir_theta_torch(su, sv)).double().view(nu, sub, nv, sub).mean((1, 3))
     f = f / f.sum()
 
     def kl():
@@ -554,7 +555,7 @@ def test_training_on_a_fixed_target_lowers_the_kl(mode):
     for step in range(40):
         u, v = torch.rand(b, generator=g), torch.rand(b, generator=g)
         batch = dict(pos=pos, wi=wi, aux=aux, u=u, v=v, u_cond=tr.net.u_condition(u, mode),
-                     F=product_lobe(df.square_to_sphere(u, v)), p=torch.full((b,), df.INV_FOUR_PI))
+                     F=product_lobe(sphere.square_to_dir_theta_torch(u, v)), p=torch.full((b,), sphere.SQUARE_TO_SOLID_ANGLE))
         r = tr.step(batch)
         assert not r["skipped"] and math.isfinite(r["loss"])
         if step % 5 == 4:
@@ -608,7 +609,7 @@ def test_masked_adam_skips_zero_gradient_rows(rows):
     table = torch.nn.Parameter(torch.randn(rows, 4, dtype=torch.float64))
     mat = torch.nn.Parameter(torch.randn(3, 3, dtype=torch.float64))
     lr, b1, b2, eps, l2 = 3e-2, 0.9, 0.99, 1e-15, 1e-3
-    opt = df.MaskedAdam([{"params": [mat], "l2": l2}, {"params": [table], "l2": 0.0, "masked": True}],
+    opt = training.MaskedAdam([{"params": [mat], "l2": l2}, {"params": [table], "l2": 0.0, "masked": True}],
                         lr=lr, betas=(b1, b2), eps=eps)
     touched = [[0, 2, 3], [2, 5, 4]]
     ref_w, ref_m, ref_v = table.detach().numpy().copy(), np.zeros((rows, 4)), np.zeros((rows, 4))
@@ -640,9 +641,9 @@ def test_masked_adam_skips_zero_gradient_rows(rows):
 
 def test_masked_adam_on_a_dense_grid_touches_only_looked_up_entries():
     torch.manual_seed(16)
-    grid = df.DenseGrid()
+    grid = encodings.DenseGrid()
     before = grid.table.detach().clone()
-    opt = df.MaskedAdam([{"params": [grid.table], "masked": True}], lr=1e-2)
+    opt = training.MaskedAdam([{"params": [grid.table], "masked": True}], lr=1e-2)
     x = torch.rand(32, 3)
     grid(x).pow(2).sum().backward()
     touched = (grid.table.grad != 0).any(1)
@@ -655,7 +656,7 @@ def test_masked_adam_on_a_dense_grid_touches_only_looked_up_entries():
 def test_masked_adam_skips_non_finite_steps():
     p = torch.nn.Parameter(torch.ones(4, 2))
     q = torch.nn.Parameter(torch.ones(3))
-    opt = df.MaskedAdam([{"params": [p], "masked": True}, {"params": [q], "l2": 1e-6}])
+    opt = training.MaskedAdam([{"params": [p], "masked": True}, {"params": [q], "l2": 1e-6}])
     p.grad = torch.ones(4, 2)
     q.grad = torch.tensor([1.0, float("nan"), 0.0])
     assert opt.step() is False
@@ -686,7 +687,7 @@ def test_trainer_skips_non_finite_batches():
 
 def test_ema_bias_corrected_from_zero():
     lin = torch.nn.Linear(3, 2, bias=False)
-    ema = df.EMA(lin, 0.95)
+    ema = training.EMA(lin, 0.95)
     assert torch.all(ema.module.weight == 0)
     w1 = lin.weight.detach().clone()
     ema.update(lin)
@@ -713,11 +714,11 @@ def test_fresh_df_guide_is_uniform():
     pos, wi, aux = one_query(16)
     with torch.inference_mode():
         lt, feat = tr.guide.theta_logits_and_phi_features(pos, wi, aux)
-        assert torch.equal(df.bin_densities(lt), torch.ones(16, 16))
-        assert torch.equal(df.bin_densities(tr.guide.phi_logits(feat, torch.rand(16))), torch.ones(16, 32))
-        wo = df.square_to_sphere(torch.rand(16), torch.rand(16))
+        assert torch.equal(density1d.bin_densities(lt), torch.ones(16, 16))
+        assert torch.equal(density1d.bin_densities(tr.guide.phi_logits(feat, torch.rand(16))), torch.ones(16, 32))
+        wo = sphere.square_to_dir_theta_torch(torch.rand(16), torch.rand(16))
         assert torch.allclose(df.guide_pdf(tr.guide, pos, wi, aux, wo, "nearest"),
-                              torch.full((16,), df.INV_FOUR_PI))
+                              torch.full((16,), sphere.SQUARE_TO_SOLID_ANGLE))
     assert tr.optimizers[0].param_groups[0]["l2"] == 1e-6 and tr.optimizers[0].param_groups[1]["l2"] == 0.0
     assert tr.optimizers[0].param_groups[1]["masked"] and not tr.optimizers[0].param_groups[0]["masked"]
     assert tr.optimizers[1].param_groups[1]["params"][0] is tr.net.phi_grid.table
@@ -734,6 +735,6 @@ def test_time_ops_smoke():
 
 def test_unknown_mode_is_rejected():
     with pytest.raises(ValueError, match="mode"):
-        df.pdf_1d(torch.ones(1, 4), torch.zeros(1), "cubic")
+        density1d.pdf_1d(torch.ones(1, 4), torch.zeros(1), "cubic")
     with pytest.raises(ValueError, match="mode"):
         df.DFTrainer("bilinear")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from chi2 import assert_sphere_sampler
+from contract import _SHAPES
 from harness.backend import init
 from methods import ppg
 from methods.base import Query
@@ -19,23 +20,9 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 
-def _unit(*v):
-    v = np.array(v, np.float64)
-    return v / np.linalg.norm(v)
-
-
-def _cone(d, axis, cos_max, value):
-    return np.where(d @ axis > cos_max, value, 0.0)
-
-
-# incident radiance along direction d (N, 3) -> (N,), each with an ambient floor so no cell is empty
-TARGETS = {
-    "small-bright-light": lambda d: _cone(d, _unit(0.3, 0.5, 0.8), 0.995, 1000.0) + 0.05,
-    "two-lights": lambda d: _cone(d, _unit(-0.6, 0.2, 0.7), 0.99, 300.0) + _cone(d, _unit(0.5, -0.7, -0.2), 0.98, 80.0)
-    + 0.02,
-    "near-uniform": lambda d: 1.0 + 0.1 * d[:, 2],
-    "grazing-lobe": lambda d: np.exp(30.0 * (d @ _unit(1.0, 0.2, 0.04) - 1.0)) * 50.0 + 0.01,
-}
+# the contract's four synthetic targets (tests/contract.py), unnormalised: PPG's D-tree normalises
+# itself, and the χ² calibration below was measured on these scales
+TARGETS = _SHAPES
 
 
 class UnitCubeScene:

@@ -1,4 +1,4 @@
-"""PPG's directional quadtrees (methods/ppg.py): topology, build, pdf normalisation, sampler vs pdf."""
+"""PPG's directional quadtrees (methods/ppg/dtree.py): topology, build, pdf normalisation, sampler vs pdf."""
 from __future__ import annotations
 
 import numpy as np

@@ -89,7 +89,7 @@ def test_no_emitter_means_no_nee_work_and_a_black_image():
 class ProductGuide(LobeGuide):
     product_inputs = "optional"
 
-    def vertex(self, query, u2, wo_bsdf, wo_nee, active):
+    def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
         import drjit as dr
         if query.roughness is None:
             self.seen_roughness = None

@@ -1,0 +1,217 @@
+"""Input encodings for neural guides and caches (PyTorch), following tiny-cuda-nn's definitions:
+the dense multi-resolution grid with smoothstep interpolation (:class:`DenseGrid`), real spherical
+harmonics of bands 0..3, OneBlob, the triangle wave and the frequency encoding.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+import torch.nn as nn
+
+
+def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """table[index] for a 2-D float32 table; 16- and 8-byte rows are copied as one complex element each
+    (about 1.5x faster than row-wise index_select on CPU). index: flat int32/int64."""
+    f = table.shape[1]
+    if table.dtype == torch.float32 and table.is_contiguous() and f in (2, 4):
+        as_one = torch.complex64 if f == 2 else torch.complex128
+        return table.view(as_one).view(-1).index_select(0, index).view(table.dtype).view(-1, f)
+    return table.index_select(0, index)
+
+
+def _scatter_add_rows(n_rows: int, index: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """zeros(n_rows, F).index_add_(0, index, src), through the fast 1-D kernel on a complex64 view
+    (pairs of float32 add exactly like float32)."""
+    f = src.shape[1]
+    if src.dtype == torch.float32 and f % 2 == 0:
+        half = f // 2
+        out = torch.zeros(n_rows * half, dtype=torch.complex64, device=src.device)
+        idx = (index.to(torch.int32)[:, None] * half
+               + torch.arange(half, dtype=torch.int32, device=src.device)).view(-1)
+        out.index_add_(0, idx, src.contiguous().view(torch.complex64).view(-1))
+        return out.view(torch.float32).view(n_rows, f)
+    return torch.zeros(n_rows, f, dtype=src.dtype, device=src.device).index_add_(0, index, src)
+
+
+class _GridInterpolate(torch.autograd.Function):
+    """out[b, l] = sum_c weight[b, l, c] * table[index[b, l, c]]; the gradient goes to the table only.
+    Saves just the indices and weights (not the gathered corner features)."""
+
+    @staticmethod
+    def forward(ctx, table, index, weight):
+        b, levels, corners = index.shape
+        ctx.save_for_backward(index, weight)
+        ctx.n_rows = table.shape[0]
+        if table.device.type == "cpu":   # fused gather + weighted sum (fbgemm), no (B, L, 8, F) temporary
+            out = nn.functional.embedding_bag(index.reshape(-1, corners), table,
+                                              per_sample_weights=weight.reshape(-1, corners), mode="sum")
+            return out.view(b, levels, table.shape[1])
+        feats = _gather_rows(table, index.reshape(-1)).view(b, levels, corners, table.shape[1])
+        return torch.einsum("blc,blcf->blf", weight, feats)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        index, weight = ctx.saved_tensors
+        src = weight[..., None] * grad_out[:, :, None, :]
+        grad_table = _scatter_add_rows(ctx.n_rows, index.reshape(-1), src.reshape(-1, src.shape[-1]))
+        return grad_table, None, None
+
+
+class DenseGrid(nn.Module):
+    """tiny-cuda-nn style dense multi-resolution grid with smoothstep interpolation.
+
+    Level l: scale s_l = base * per_level_scale^l - 1, res_l = ceil(s_l) + 1 vertices per axis, size res_l^3
+    rounded up to a multiple of 8. Lookup c = x s_l + 0.5, i = floor(c), t = c - i, weight t^2 (3 - 2t);
+    entry (i_x + i_y res + i_z res^2) mod size. One flat table (total_entries, features); output (B, L*F),
+    level-major."""
+
+    def __init__(self, levels: int = 8, features: int = 4, base_resolution: int = 8,
+                 per_level_scale: float = 1.405, init: float = 1e-4, wrap: bool = True,
+                 clamp_input: bool = True):
+        super().__init__()
+        self.levels, self.features = levels, features
+        self.wrap, self.clamp_input = wrap, clamp_input
+        # s_l rounded to float32, the precision tiny-cuda-nn computes it in
+        scales = [float(torch.tensor(base_resolution * per_level_scale ** l - 1.0, dtype=torch.float32))
+                  for l in range(levels)]
+        self.scales = scales
+        self.resolutions = [int(math.ceil(s)) + 1 for s in scales]
+        self.level_sizes = [(r ** 3 + 7) // 8 * 8 for r in self.resolutions]
+        offsets = [0]
+        for n in self.level_sizes:
+            offsets.append(offsets[-1] + n)
+        self.level_offsets = offsets[:-1]
+        self.n_entries = offsets[-1]
+        self.n_output_dims = levels * features
+        self.table = nn.Parameter(torch.empty(self.n_entries, features).uniform_(-init, init))
+        corner = torch.tensor(list(itertools.product((0, 1), repeat=3)), dtype=torch.int64)  # (8, 3) dx dy dz
+        res = torch.tensor(self.resolutions, dtype=torch.int64)
+        strides = torch.stack([torch.ones_like(res), res, res * res], dim=1)                  # (L, 3)
+        corner_rows = strides @ corner.T + torch.tensor(self.level_offsets)[:, None]          # (L, 8)
+        self.register_buffer("_scale", torch.tensor(scales, dtype=torch.float32), persistent=False)
+        self.register_buffer("_res", res.to(torch.int32), persistent=False)
+        self.register_buffer("_res2", (res * res).to(torch.int32), persistent=False)
+        self.register_buffer("_corner_rows_t", corner_rows.T.contiguous().to(torch.int32), persistent=False)
+        self.register_buffer("_level_offset", torch.tensor(self.level_offsets, dtype=torch.int32),
+                             persistent=False)
+        # Levels where (i_x + i_y res + i_z res^2) can reach the level size: for x in [0, 1] the largest
+        # corner coordinate is floor(s_l + 0.5) + 1 (float32 as in the lookup); without the input clamp,
+        # every level (negative cells included).
+        self._wrap_levels = []
+        for lvl, (s, r, size, off) in enumerate(zip(scales, self.resolutions, self.level_sizes,
+                                                    self.level_offsets)):
+            top = int(torch.floor(torch.tensor(s, dtype=torch.float32) + 0.5)) + 1
+            if not clamp_input or top * (1 + r + r * r) >= size:
+                self._wrap_levels.append((lvl, size, off))
+
+    def lookup(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, 3) in [0, 1]^3 -> flat table rows (B, L, 8) int32 and corner weights (B, L, 8).
+        Corner c = 4 dx + 2 dy + dz. Depends only on the grid geometry, so grids of one shape share it.
+
+        The per-axis work runs in an (axis, level, B) layout (contiguous broadcasting is several times
+        faster on CPU than broadcasting over a trailing dimension of 3 or 8); the corner weights are
+        formed there and transposed once."""
+        levels = self.levels
+        with torch.no_grad():
+            x = x.detach().to(torch.float32)
+            if self.clamp_input:
+                x = x.clamp(0.0, 1.0)
+            b = x.shape[0]
+            c = x.t().contiguous()[:, None, :] * self._scale[:, None] + 0.5     # (3, L, B)
+            cell = torch.floor(c)
+            t = c - cell
+            w1 = t * t * (3.0 - 2.0 * t)                                         # smoothstep
+            w = torch.stack([1.0 - w1, w1], dim=1)                              # (3 axes, 2 bits, L, B)
+            wxy = w[0, :, None] * w[1, None]                                     # (2, 2, L, B)
+            weight = (wxy[:, :, None] * w[2, None, None]).view(8, levels, b).permute(2, 1, 0).contiguous()
+            cell = cell.to(torch.int32)
+            res, res2 = self._res[:, None], self._res2[:, None]
+            if self.wrap:
+                base = cell[0] + cell[1] * res + cell[2] * res2                  # (L, B)
+                index = base[None] + self._corner_rows_t[:, :, None]             # (8, L, B) table rows
+                for lvl, size, offset in self._wrap_levels:
+                    # only the levels whose corners can pass the level size; row = offset + (i mod size)
+                    index[:, lvl].sub_(offset).remainder_(size).add_(offset)
+                index = index.permute(2, 1, 0).contiguous()                      # (B, L, 8)
+            else:  # labelled alternative: clamp each corner coordinate to res - 1
+                bits = torch.arange(2, dtype=torch.int32, device=x.device)[:, None, None]
+                ci = torch.minimum((cell[:, None] + bits).clamp_(min=0), res[None] - 1)   # (3, 2, L, B)
+                i8 = ci[0][:, None, None] + ci[1][None, :, None] * res + ci[2][None, None, :] * res2
+                index = i8.view(8, levels, b).permute(2, 1, 0) + self._level_offset[:, None]
+                index = index.contiguous()
+        return index, weight
+
+    def interpolate(self, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        out = _GridInterpolate.apply(self.table, index, weight)
+        return out.reshape(index.shape[0], self.n_output_dims)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.interpolate(*self.lookup(x))
+
+
+_SH_C = {
+    "c0": 0.5 / math.sqrt(math.pi),
+    "c1": math.sqrt(3.0) / (2.0 * math.sqrt(math.pi)),
+    "c2a": math.sqrt(15.0) / (2.0 * math.sqrt(math.pi)),
+    "c2b": math.sqrt(5.0) / (4.0 * math.sqrt(math.pi)),
+    "c2c": math.sqrt(15.0) / (4.0 * math.sqrt(math.pi)),
+    "c3a": math.sqrt(70.0) / (8.0 * math.sqrt(math.pi)),
+    "c3b": math.sqrt(105.0) / (2.0 * math.sqrt(math.pi)),
+    "c3c": math.sqrt(42.0) / (8.0 * math.sqrt(math.pi)),
+    "c3d": math.sqrt(7.0) / (4.0 * math.sqrt(math.pi)),
+    "c3e": math.sqrt(105.0) / (4.0 * math.sqrt(math.pi)),
+}
+
+
+def spherical_harmonics_deg4(d: torch.Tensor) -> torch.Tensor:
+    """Real orthonormal SH, bands 0..3 (16 features, tiny-cuda-nn "degree 4" order and signs) of the unit
+    vector d (B, 3). The network's (wi + 1)/2 input is evaluated on 2*input - 1 = wi, so pass wi itself."""
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    xx, yy, zz = x * x, y * y, z * z
+    c = _SH_C
+    return torch.stack([
+        torch.full_like(x, c["c0"]),
+        -c["c1"] * y, c["c1"] * z, -c["c1"] * x,
+        c["c2a"] * x * y, -c["c2a"] * y * z, c["c2b"] * (3.0 * zz - 1.0), -c["c2a"] * x * z,
+        c["c2c"] * (xx - yy),
+        c["c3a"] * y * (yy - 3.0 * xx),
+        c["c3b"] * x * y * z, c["c3c"] * y * (1.0 - 5.0 * zz), c["c3d"] * z * (5.0 * zz - 3.0),
+        c["c3c"] * x * (1.0 - 5.0 * zz), c["c3e"] * z * (xx - yy), c["c3a"] * x * (3.0 * yy - xx),
+    ], dim=1)
+
+
+def one_blob(x: torch.Tensor, bins: int = 4) -> torch.Tensor:
+    """OneBlob: (B, D) values in [0, 1] -> (B, D*bins); bin j of a value t holds the mass over
+    [j/n, (j+1)/n] of a quartic kernel of radius 1/n centred at t, with copies at t - 1 and t + 1
+    (wrap-around). The bins of one value sum to 1. Layout: value-major.
+
+    The copies are folded exactly: for t in [0, 1] the copy at t + 1 puts into bin n-1 what the kernel at t
+    has over [-1/n, 0], and the copy at t - 1 puts into bin 0 what it has over [1, 1 + 1/n]. So one kernel
+    CDF is evaluated at the n + 3 edges (j/n, j = -1..n+1) and the two outer masses are added back."""
+    x = x.clamp(0.0, 1.0)
+    edges = torch.arange(-1, bins + 2, dtype=x.dtype, device=x.device) * (1.0 / bins)    # (n + 3,)
+    z = ((edges - x[..., None]) * bins).clamp_(-1.0, 1.0)                                # (B, D, n+3)
+    zz = z * z
+    cdf = z * (15.0 / 16.0 + zz * (-5.0 / 8.0 + zz * (3.0 / 16.0))) + 0.5                # quartic kernel CDF
+    mass = cdf[..., 1:] - cdf[..., :-1]                                                  # bins -1..n
+    out = mass[..., 1:-1].clone()
+    out[..., 0] += mass[..., -1]
+    out[..., -1] += mass[..., 0]
+    return out.reshape(x.shape[0], -1)
+
+
+def triangle_wave(u: torch.Tensor, frequencies: int = 12) -> torch.Tensor:
+    """(B,) -> (B, frequencies): s_j = u 2^(j-1) + j/4, feature 4 |s_j - floor(s_j) - 1/2| - 1."""
+    j = torch.arange(frequencies, dtype=u.dtype, device=u.device)
+    s = u[:, None] * torch.exp2(j - 1.0) + 0.25 * j
+    return 4.0 * torch.abs(s - torch.floor(s) - 0.5) - 1.0
+
+
+def frequency_encoding(x: torch.Tensor, octaves: int = 12) -> torch.Tensor:
+    """(B, D) -> (B, D*2*octaves): sin(2^j pi x_d), cos(2^j pi x_d), j = 0..octaves-1 (NRC).
+    Layout per dimension d: (sin j=0, cos j=0, sin j=1, ...), like tiny-cuda-nn."""
+    f = torch.exp2(torch.arange(octaves, dtype=x.dtype, device=x.device)) * math.pi
+    a = x[..., None] * f                                                                  # (B, D, J)
+    return torch.stack([torch.sin(a), torch.cos(a)], dim=-1).reshape(x.shape[0], -1)

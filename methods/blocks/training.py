@@ -1,0 +1,177 @@
+"""Training machinery shared by neural guides and caches: Adam with tiny-cuda-nn's semantics and
+sparse (masked) grid rows (:class:`MaskedAdam`), the zero-started bias-corrected EMA whose copy does
+all inference (:class:`EMA`), and the guarded train step (:class:`Trainer`: a non-finite loss or
+gradient skips the step and is counted, so one bad batch cannot poison a network).
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn as nn
+
+
+class MaskedAdam(torch.optim.Optimizer):
+    """Adam with tiny-cuda-nn semantics.
+
+    * L2 (group key ``l2``) is added to the gradient (not decoupled); give it to MLP matrices only.
+    * Each parameter has its own step count; lr_t = lr sqrt(1 - β2^t) / (1 - β1^t);
+      update w -= lr_t m / (sqrt(v) + eps).
+    * Group key ``masked=True`` (grid tables, 2-D): rows whose gradient is exactly zero in a step are
+      skipped: no moment update, no step increment (per-row step counters), no value change.
+    * :meth:`step` returns False, changes nothing and increments ``skipped_nonfinite`` if any gradient is
+      non-finite."""
+
+    def __init__(self, params, lr: float = 3e-2, betas: tuple[float, float] = (0.9, 0.99), eps: float = 1e-15,
+                 l2: float = 0.0, masked: bool = False):
+        super().__init__(params, dict(lr=lr, betas=betas, eps=eps, l2=l2, masked=masked))
+        self.skipped_nonfinite = 0
+
+    def _grads(self) -> list[torch.Tensor]:
+        return [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+
+    def grads_finite(self) -> bool:
+        """All gradients finite. One float64 sum per tensor: NaN and Inf propagate, and a float64 sum of
+        float32 values cannot overflow, so this is exact (and cheaper than isfinite on 4 M entries)."""
+        grads = self._grads()
+        if not grads:
+            return True
+        return bool(torch.isfinite(torch.stack([g.sum(dtype=torch.float64) for g in grads])).all())
+
+    @torch.no_grad()
+    def step(self, closure=None, check_finite: bool = True) -> bool:  # noqa: D401
+        if check_finite and not self.grads_finite():
+            self.skipped_nonfinite += 1
+            return False
+        for group in self.param_groups:
+            lr, (b1, b2), eps, l2 = group["lr"], group["betas"], group["eps"], group["l2"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                g = p.grad
+                if l2:
+                    g = g.add(p, alpha=l2)
+                state = self.state[p]
+                if not state:
+                    state["exp_avg"] = torch.zeros_like(p)
+                    state["exp_avg_sq"] = torch.zeros_like(p)
+                    state["step"] = (torch.zeros(p.shape[0], dtype=torch.int32, device=p.device)
+                                     if group["masked"] else 0)
+                m, v = state["exp_avg"], state["exp_avg_sq"]
+                if group["masked"]:
+                    state["calls"] = state.get("calls", 0) + 1
+                    self._masked_update(p, g, m, v, state, lr, b1, b2, eps)
+                else:
+                    state["step"] += 1
+                    t = state["step"]
+                    m.lerp_(g, 1.0 - b1)
+                    v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+                    lr_t = lr * math.sqrt(1.0 - b2 ** t) / (1.0 - b1 ** t)
+                    p.addcdiv_(m, v.sqrt().add_(eps), value=-lr_t)
+        return True
+
+    @staticmethod
+    def _lr_table(state, lr, b1, b2, dtype, device) -> torch.Tensor:
+        """lr_t = lr sqrt(1 - b2^t) / (1 - b1^t) for t = 0..calls (entry 0 = 0), computed in float64.
+        A row's step count never exceeds the number of calls, so a row's lr_t is one gather."""
+        table = state.get("lr_table")
+        key = (lr, b1, b2)
+        if table is None or table.numel() <= state["calls"] or state.get("lr_key") != key:
+            t = torch.arange(max(2 * state["calls"], 16) + 1, dtype=torch.float64)
+            table = lr * torch.sqrt(1.0 - b2 ** t) / (1.0 - b1 ** t)
+            table[0] = 0.0
+            state["lr_table"], state["lr_key"] = table.to(dtype=dtype, device=device), key
+        return state["lr_table"]
+
+    def _masked_update(self, p, g, m, v, state, lr, b1, b2, eps):
+        steps = state["step"]
+        touched = g.reshape(g.shape[0], -1).ne(0).any(dim=1)
+        n_touched = int(touched.sum())
+        if n_touched == 0:
+            return
+        table = self._lr_table(state, lr, b1, b2, p.dtype, p.device)
+        shape = (-1,) + (1,) * (p.dim() - 1)
+        if n_touched * 4 < p.shape[0]:          # sparse: gather, update and scatter the touched rows only
+            rows = touched.nonzero().squeeze(1)
+            g_r = g.index_select(0, rows)
+            t = steps.index_select(0, rows) + 1
+            steps.index_copy_(0, rows, t)
+            m_r = m.index_select(0, rows).lerp_(g_r, 1.0 - b1)
+            v_r = v.index_select(0, rows).mul_(b2).addcmul_(g_r, g_r, value=1.0 - b2)
+            m.index_copy_(0, rows, m_r)
+            v.index_copy_(0, rows, v_r)
+            lr_t = table.index_select(0, t.long()).view(shape)
+            p.index_copy_(0, rows, p.index_select(0, rows).addcdiv_(m_r * lr_t, v_r.sqrt().add_(eps), value=-1.0))
+            return
+        # dense masked update: untouched rows get moment weight 0 and lr 0, so they stay bit-identical
+        steps.add_(touched.to(steps.dtype))
+        mask = touched.to(p.dtype).view(shape)
+        m.lerp_(g, mask * (1.0 - b1))
+        v.lerp_(g * g, mask * (1.0 - b2))
+        lr_t = table.index_select(0, (steps * touched).long()).view(shape)          # 0 where untouched
+        denom = v.sqrt().add_(eps)
+        if eps <= 0:
+            denom.clamp_(min=torch.finfo(p.dtype).tiny)    # untouched rows with v = 0: 0 / tiny = 0
+        p.addcdiv_(m * lr_t, denom, value=-1.0)
+
+
+class EMA:
+    """Zero-started, bias-corrected exponential moving average of a module's parameters:
+    e_t = (γ (1 - γ^(t-1)) e_{t-1} + (1 - γ) w_t) / (1 - γ^t), so e_1 = w_1. ``module`` is a full copy used
+    for inference; before the first update all its parameters are zero (DF: uniform guide)."""
+
+    def __init__(self, module: nn.Module, decay: float):
+        self.decay = float(decay)
+        self.steps = 0
+        self.module = copy.deepcopy(module)
+        self.module.requires_grad_(False)
+        with torch.no_grad():
+            for q in self.module.parameters():
+                q.zero_()
+        self._shadow = list(self.module.parameters())
+
+    @torch.no_grad()
+    def update(self, module: nn.Module) -> None:
+        src = list(module.parameters())
+        if len(src) != len(self._shadow):
+            raise ValueError("EMA.update: module does not match the shadow copy")
+        self.steps += 1
+        g, t = self.decay, self.steps
+        a = g * (1.0 - g ** (t - 1)) / (1.0 - g ** t)
+        b = (1.0 - g) / (1.0 - g ** t)
+        torch._foreach_mul_(self._shadow, a)
+        torch._foreach_add_(self._shadow, [s.detach() for s in src], alpha=b)
+
+
+class Trainer:
+    """A network (raw weights, trained), its EMA (used for inference) and its optimizers.
+    :meth:`guarded_step` is the one train step every neural method takes."""
+
+    def __init__(self, net: nn.Module, ema_decay: float, optimizers: list):
+        self.net = net
+        self.ema = EMA(net, ema_decay)
+        self.optimizers = optimizers
+        self.steps = 0
+        self.skipped_nonfinite = 0
+
+    def guarded_step(self, loss_fn) -> dict:
+        """Zero the gradients, evaluate ``loss_fn()``, back-propagate; if the loss or any gradient is
+        not finite, count it and change nothing; else step every optimizer and update the EMA."""
+        for p in self.net.parameters():
+            p.grad = None
+        loss = loss_fn()
+        finite = bool(torch.isfinite(loss))
+        if finite:
+            loss.backward()
+            finite = all(o.grads_finite() for o in self.optimizers)
+        if not finite:
+            self.skipped_nonfinite += 1
+            for o in self.optimizers:
+                o.skipped_nonfinite += 1
+            return dict(loss=float(loss.detach()), skipped=True)
+        for o in self.optimizers:
+            o.step(check_finite=False)
+        self.ema.update(self.net)
+        self.steps += 1
+        return dict(loss=float(loss.detach()), skipped=False)

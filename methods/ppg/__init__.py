@@ -1,0 +1,131 @@
+"""PPG: Practical Path Guiding (Müller, Gross, Novák, EGSR 2017) and variance-aware PPG (Rath et al.
+2020); registry names ``ppg`` and ``vapg`` (PPG with ``distribution: full``).
+
+The SD-tree: a spatial binary tree over the scene's bounding cube (:class:`STree`) whose leaves own
+directional quadtrees (D-trees), all held in one flat *forest* (:class:`DTreeForest`, shared NumPy
+pools). Reset, build, refinement and splatting run on the host between passes, vectorised by tree
+level (frontier expansion, no per-record Python loops); lookups, pdfs and sampling run in Dr.Jit over
+the wavefront, so PPG guides from inside the tracer's megakernel. Iterations of 1, 2, 4, ... training
+passes.
+
+Options (:class:`PPGConfig`):
+
+* ``distribution``: ``radiance`` (PPG: RGB mean of L_i, divided by the mixture pdf once);
+  ``simple`` ((mean(f·cos·L)·m)²) and ``full`` ((mean(acc·p/I_px)·m)², the default of ``vapg``), with
+  the MIS compensation m = p_g/p (1 before the first build and in guide holes), the sqrt(s·4^-d) leaf
+  transform at build, and I_px from the training passes' images (:meth:`Guide.observe_pass`): three
+  rounds of a separable clamp-to-edge box sum with VAR's half-width rule, + 1e-3, 0.5 before the first
+  estimate. The pixel estimate uses the accumulated image of all training passes so far (the GPU
+  port's choice; the VAR code uses the last iteration only) and is refreshed after every iteration.
+* vapg ablations (defaults = the published method): ``estimate_floor`` (1e-3), ``estimate_filter`` (``box`` | ``none``),
+  ``estimate_frames`` (``all`` | ``last``: the VAR code's last iteration), ``estimate_image`` (an EXR as
+  I_px, an oracle), ``sqrt_build`` and ``mis_compensation`` (on); see "vapg" below for what they showed.
+* ``spatial_filter``: ``stochastic`` (default; jitter within the record's leaf box), ``box`` (every
+  overlapped leaf gets w·Vol(B∩L)/Vol(B); the part outside the cube is lost) or ``nearest``.
+* ``directional_filter``: ``box`` (default; a square of the receiving building leaf's size, the part
+  outside [0,1]² lost, no seam wrap) or ``nearest``.
+* ``selection``: ``fixed`` α = ``bsdf_fraction`` (0.5; the paper preset sets 0.3) or ``learned``: one
+  logit per S-tree leaf, Adam on the KL (or ``var``) loss, θ ∈ [-20, 20], α ∈ [2e-9,
+  1 - 2e-9], state copied to both children on a split, α uploaded as an evaluated per-leaf array
+  gathered by leaf (never a literal, which would recompile the kernels). For ``simple``/``full`` the
+  loss sees the relative full integrand, as the VAR code.
+* ``combination``: ``all`` (default, the harness's equal-weight accumulation, the DF
+  protocol), ``discard`` (the last group of passes only: the frozen render passes, or the running
+  iteration at a checkpoint during training), ``inversevar`` (the last <= 4 groups weighted by
+  N_k/σ̂²_k, with σ̂² from per-pixel sample moments the tracer returns) and ``inversevar_code``
+  (1/σ̂²_k, the PPG code's weights). Groups are PPG iterations (``image_group`` from :meth:`update`)
+  and the render passes, which the runner sums separately (:meth:`Guide.combine_images`).
+* NEE interaction: the tracer's ``record_target`` (``weighted`` / ``full`` / ``indirect``)
+  decides what a record's L_i holds (PPG's ``always`` = ``indirect``, ``never`` = tracer ``nee: false``);
+  ``nee_mode: kickstart`` is the PPG code's own mode (see the deviations below).
+
+Safeguards: records with p <= 0 or non-finite/negative acc or f·cos are rejected and
+counted; L_c = acc_c/β_c only where β_c·p > 1e-4 (anti-firefly); enormous finite values are kept and
+splatted as they are (float64 sums); W counts records whose value is 0; no finite scene bounds, or
+no training energy at all, leave BSDF sampling in force with a warning.
+
+Deviations from the papers and their code, and why:
+
+* The schedule is the harness's (one for all methods): training ends where its training share ends,
+  usually inside an iteration; see :class:`PPG`. VAPG therefore keeps PPG's schedule (no VAR time
+  schedule, no disabled extension rule) and PPG's practical defaults (c = 4000, ρ = 0.01, filters),
+  which is the DF protocol's "PPG preset with distribution = full".
+* Learned α: at most ``selection_max_steps`` (256) Adam steps per leaf and pass; a leaf with more than
+  2·256 records per pass takes proportionally larger mini-batches instead of one step per record pair
+  (Python cost per pass is bounded by the number of rounds, not by the records). α changes between
+  passes only. Delta-lobe and null records do not train α (the tracer never records delta vertices).
+* ``discard``/``inversevar`` combine the harness's groups: with an spp budget the final group is the
+  render share of the budget, not PPG's extended final iteration.
+* NEE interaction, the PPG code's ``kickstart`` (``nee_mode: kickstart``): NEE is on for a pass
+  while the training spp rendered before its iteration started is below ``kickstart_spp`` (128), off
+  afterwards (a guide may switch the tracer's NEE per pass, :meth:`Guide.pass_nee`). The render passes
+  count as one more iteration that starts at the total training spp: NEE is off in them once training
+  rendered at least ``kickstart_spp`` spp, and stays on after a shorter training; while it is on,
+  every record has weight 0.5 and each light sample adds a record (ω_l, L̂ = Le·w_l, p = p_l, weight
+  0.5). Deviation: the light-sample records skip the β·p anti-firefly test (their throughput is not
+  recorded) and never train the learned α. Radiance target only.
+
+Left out: the 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
+default). The optional S-tree memory cap (off by default in the PPG code).
+
+vapg (variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment).
+**At the budgets of this machine vapg loses to PT, and that is the method, not a bug** (measured
+Dec 2026 in the DF paper protocol: no NEE/RR, alpha = 0.3, 6 events, 256 spp, 4 spp per pass,
+door, seeds 0-2; relMSE mean ± std):
+
+* 192x108: PT 1.03 ± 0.05, PPG 0.98 ± 0.13, vapg 2.19 ± 0.67; at 1024 spp PT 0.27 ± 0.01,
+  PPG 0.23 ± 0.02, vapg 0.52 ± 0.06. More spp barely helps; more pixels (more training paths at
+  equal spp) does: PPG/PT and vapg/PT are 2.1 and 4.5 at 96x54, 0.94 and 2.1 at 192x108, 0.51
+  and 1.11 at 384x216 (2 seeds), roughly halving per 4x pixels. The DF paper's 1280x720 has 44x
+  our pixels, which puts its vapg 3.8x and PPG 9.7x better than PT within reach of this trend.
+* Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
+  and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
+  effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
+  radiance target: 17-323; ``simple``: about 20; the reference image as I_px: 1.8; a constant
+  I_px: 2.0, so the squared path prefix makes the tail, not the noise of I_px). Each D-tree is a
+  spike around one training path that 1 - alpha = 70 % of the samples follow, while paths that
+  find the light elsewhere carry up to 1/alpha per bounce: 93 % of vapg's untrimmed error sits in
+  the top 0.1 % of elements (PT: 13 %).
+* Checked and correct: the record's pixel (lane // spp, row-major), the sqrt(s·4^-d) build and
+  m = p_g/p, as the VAR code does them (tests/test_vapg_*.py).
+* Ablations at 192x108 (the ``estimate_*``, ``sqrt_build`` and ``mis_compensation`` options),
+  none of which beats PT: the reference image as I_px 2.18 ± 1.06, floor 0.1 1.65 ± 0.45,
+  unfiltered I_px 1.93 ± 0.04, the last iteration's image 2.54 ± 0.10, no m 2.30 ± 0.02, no sqrt
+  3.72 ± 0.80, render passes only 2.19 ± 0.68, alpha = 0.5 1.34 ± 0.28 (PPG 0.77 ± 0.16),
+  learned alpha 1.41 ± 0.48, ``simple`` 1.08 ± 0.32. The fixed alpha = 0.3 of the protocol hurts
+  vapg much more than PPG.
+
+Conventions: the square is the cylindrical equal-area map of the full sphere,
+``u = (z + 1) / 2``, ``v = phi / (2 pi)``, so ``pdf_omega = pdf_square / (4 pi)``. A D-tree node has four
+slots; slot ``i`` covers ``u >= 1/2`` when ``i & 1`` and ``v >= 1/2`` when ``i & 2``. Slot energies are
+float64. A child index of -1 marks a leaf slot.
+
+Layout: :mod:`.dtree` (the D-tree forest, its device pdf and sampling), :mod:`.stree` (the S-tree and
+its device lookup), :mod:`.images` (vapg's pixel estimate, the image combinations), :mod:`.selection`
+(the learned α) and :mod:`.guide` (:class:`PPGConfig`, :class:`PPG`). The direction <-> square maps
+are the z-up maps of :mod:`methods.blocks.sphere`, re-exported here under PPG's names. Importing this
+package imports Dr.Jit and Mitsuba only inside the functions that need them, and never PyTorch.
+"""
+from __future__ import annotations
+
+from methods.blocks.sphere import dir_to_square_zup as dir_to_square
+from methods.blocks.sphere import dir_to_square_zup_np as dir_to_square_np
+from methods.blocks.sphere import square_to_dir_zup as square_to_dir
+from methods.blocks.sphere import square_to_dir_zup_np as square_to_dir_np
+from methods.ppg.dtree import MAX_DEPTH, MAX_NODES, DeviceForest, DTreeForest, device_pdf, device_sample, take_trees
+from methods.ppg.guide import (COMBINATIONS, DIRECTIONAL_FILTERS, DISTRIBUTIONS, FIREFLY_BETA_PDF, NEE_MODES,
+                               SELECTION_LOSSES, SELECTIONS, SPATIAL_FILTERS, PPG, PPGConfig)
+from methods.ppg.images import (box_sum, combination_weights, iteration_variance, pixel_estimate,
+                                pixel_filter_half_width)
+from methods.ppg.selection import SelectionAdam
+from methods.ppg.stree import STree, device_stree_lookup, stree_threshold
+
+__all__ = [
+    "PPG", "PPGConfig", "DISTRIBUTIONS", "SPATIAL_FILTERS", "DIRECTIONAL_FILTERS", "SELECTIONS", "SELECTION_LOSSES",
+    "COMBINATIONS", "NEE_MODES", "FIREFLY_BETA_PDF",
+    "DTreeForest", "DeviceForest", "device_pdf", "device_sample", "take_trees", "MAX_DEPTH", "MAX_NODES",
+    "STree", "device_stree_lookup", "stree_threshold",
+    "box_sum", "pixel_filter_half_width", "pixel_estimate", "iteration_variance", "combination_weights",
+    "SelectionAdam",
+    "dir_to_square", "dir_to_square_np", "square_to_dir", "square_to_dir_np",
+]

@@ -1,0 +1,224 @@
+"""The contract every registered guide must meet, as checks that return what they found wrong.
+
+The checks know nothing about any method: a guide is fitted through its own ``update`` on synthetic
+training records (:func:`synthetic_records`, every record field filled, so any method finds what it
+asks for), then its sampler and pdf are examined at one query. ``tests/test_contract.py`` runs them
+over the registry, and over deliberately broken guides to show that they can fail.
+
+Fixture hook: a guide class may define ``contract_fit(self, fit)`` to replace the default fit
+(:func:`default_fit`: ``passes`` updates on synthetic records, then ``end_training``), e.g. a method
+that trains from something other than records; nothing else is method-specific.
+"""
+from __future__ import annotations
+
+import zlib
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from methods.base import Query, Records
+
+INV_4PI = 1.0 / (4.0 * np.pi)
+
+
+def _unit(*v):
+    v = np.array(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def _cone(d, axis, cos_max, value):
+    return np.where(d @ axis > cos_max, value, 0.0)
+
+
+# incident radiance along direction d (N, 3) -> (N,); every target is > 0 everywhere. Shapes, not
+# scales: :func:`_normalised` gives each a mean of 1 over the sphere (radiance of order 1 to 100),
+# because DF's loss weights grow with the radiance (F/p) and on a target of peak 1000 its softmax
+# saturates, leaving a whole light at pdf 0 (measured: 40 % of the target's mass for DF-L without
+# cache); that is a property of the method at such radiance, recorded, not a sampler bug.
+_SHAPES = {
+    "small-bright-light": lambda d: _cone(d, _unit(0.3, 0.5, 0.8), 0.995, 1000.0) + 0.05,
+    "two-lights": lambda d: _cone(d, _unit(-0.6, 0.2, 0.7), 0.99, 300.0) + _cone(d, _unit(0.5, -0.7, -0.2), 0.98, 80.0)
+    + 0.02,
+    "near-uniform": lambda d: 1.0 + 0.1 * d[:, 2],
+    "grazing-lobe": lambda d: np.exp(30.0 * (d @ _unit(1.0, 0.2, 0.04) - 1.0)) * 50.0 + 0.01,
+}
+
+
+def _normalised(shape):
+    d = np.random.default_rng(0).normal(size=(400_000, 3))
+    mean = float(shape(d / np.linalg.norm(d, axis=1, keepdims=True)).mean())
+    return lambda x: shape(x) / mean
+
+
+TARGETS = {name: _normalised(shape) for name, shape in _SHAPES.items()}
+
+
+def query_point(scene) -> np.ndarray:
+    box = scene.bbox()
+    return (np.array(box.min, np.float64).ravel() + np.array(box.max, np.float64).ravel()) / 2
+
+
+def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, bad: str | None = None) -> Records:
+    """``n`` records in a box of half-size ``spread`` around ``p0`` whose directions are uniform on the sphere and whose incident
+    radiance is ``target(wo)``: f·cos = 1, pdf = 1/(4 pi), the path ending at the next vertex (so
+    Li = next_Le, no smooth next vertex, no NEE sample). ``bad`` poisons a fifth of the records
+    with NaN, Inf, a negative value, a zero pdf or 1e30 (in Li and the pdf) for robustness checks."""
+    wo = rng.normal(size=(n, 3))
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    Li = np.repeat(target(wo)[:, None], 3, axis=1)
+    pdf = np.full(n, INV_4PI)
+    if bad is not None:
+        sel = rng.random(n) < 0.2
+        value = {"nan": np.nan, "inf": np.inf, "negative": -5.0, "zero-pdf": None, "huge": 1e30}[bad]
+        if value is None:
+            pdf[sel] = 0.0
+        else:
+            Li[sel] = value
+            pdf[sel] = value if bad != "negative" else pdf[sel]
+    # positions spread over a box around the query, as records of a scene are: a neural guide trained
+    # on one point sees every step hit the same grid cells and collapses onto one lobe within 60 steps
+    p = p0 + spread * rng.uniform(-1, 1, (n, 3))
+    f3 = lambda a: mi.Vector3f(np.ascontiguousarray(a.T, np.float32))  # noqa: E731
+    c3 = lambda a: mi.Color3f(np.ascontiguousarray(np.broadcast_to(a, (n, 3)).T, np.float32))  # noqa: E731
+    f1 = lambda a: mi.Float(np.ascontiguousarray(np.broadcast_to(a, (n,)), np.float32))  # noqa: E731
+    up = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
+    return Records(
+        p=mi.Point3f(f3(p)), n=f3(up), wi=f3(up), wo=f3(wo), pdf=f1(pdf), bsdf_cos=c3(1.0), Li=c3(Li),
+        bounce=mi.UInt32(np.zeros(n, np.uint32)), sample_index=mi.UInt32(rng.integers(0, pixels * spp, n).astype(np.uint32)),
+        beta=c3(1.0), pdf_bsdf=f1(INV_4PI), pdf_guide=f1(0.0), roughness=f1(1.0), albedo_diffuse=c3(0.5),
+        albedo_specular=c3(0.0), Ls_nee=c3(0.0), next_query=mi.Bool(np.zeros(n, bool)), next_p=mi.Point3f(f3(p + wo)),
+        next_n=f3(-wo), next_roughness=f1(1.0), next_albedo_diffuse=c3(0.5), next_albedo_specular=c3(0.0),
+        next_Le=c3(Li), nee_wo=f3(up), nee_pdf=f1(0.0), nee_Li=c3(0.0), nee_bsdf_cos=c3(0.0), size=n, spp=spp,
+        counts={})
+
+
+class Fit:
+    """What a fit needs: the scene (for ``prepare``), the query point, the target, a seeded generator."""
+
+    def __init__(self, scene, target_name: str, passes: int = 3, n: int = 60_000, spp: int = 4, bad=None):
+        self.scene, self.target_name, self.target = scene, target_name, TARGETS[target_name]
+        self.passes, self.n, self.spp, self.bad = passes, n, spp, bad
+        self.p0 = query_point(scene)
+        box = scene.bbox()
+        self.spread = 0.25 * (np.array(box.max, np.float64).ravel() - np.array(box.min, np.float64).ravel())
+        w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+        self.width, self.height = w, h
+        self.rng = np.random.default_rng(zlib.crc32(target_name.encode()))
+
+    def records(self, bad=None) -> Records:
+        return synthetic_records(self.target, self.n, self.p0, self.spread, self.rng, self.spp, self.width * self.height, bad)
+
+
+def default_fit(guide, fit: Fit) -> dict:
+    """``passes`` training passes of synthetic records through the training protocol, then the freeze.
+    Returns the update results' stats merged."""
+    from harness.analysis import analyze
+    guide.prepare(fit.scene, analyze(fit.scene))
+    image = np.ones((fit.height, fit.width, 3), np.float32)
+    for i in range(fit.passes):
+        guide.observe_pass(image, fit.spp)
+        guide.update(fit.records(bad=fit.bad if i == 0 else None))
+    guide.end_training()
+    return {}
+
+
+def fitted(guide, fit: Fit):
+    hook = getattr(type(guide), "contract_fit", None)
+    (hook or default_fit)(guide, fit)
+    return guide
+
+
+def query(fit: Fit, n: int) -> Query:
+    p = mi.Point3f(*(dr.full(mi.Float, float(c), n) for c in fit.p0))
+    up = mi.Vector3f(dr.zeros(mi.Float, n), dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, n))
+    return Query(p=p, n=up, wi=up, roughness=None)
+
+
+def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 16, bins_v: int = 8):
+    """χ² of a sampler against the pdf q it reports, without integrating q over bins.
+
+    Half the samples come from the guide, half uniformly from the sphere (u = 1/4 pi); every sample
+    is weighted by 1/m with m = (u + q)/2, the reported pdf of that defensive mixture. Per bin B the
+    weighted mean estimates ∫_B (u + s)/(u + q), the bin's solid angle A exactly when the sampler's
+    true density s equals q, for any q however spiky (a count χ² needs bin integrals of q, which a
+    quadrature gets wrong for piecewise-constant pdfs with cells finer than a bin). Weights are at
+    most 8 pi, and every bin holds uniform samples, so each bin's standard error is reliable even
+    where q is tiny. Returns (statistic, bins, p-value); the statistic is Σ z² over equal-area bins of
+    the z-up square, compared with χ²(bins)."""
+    from scipy import stats
+    k = bins_u * bins_v
+
+    def per_bin(wo, q):
+        u = np.clip((np.clip(wo[:, 2], -1, 1) + 1) / 2, 0, 1 - 1e-9)
+        v = np.mod(np.arctan2(wo[:, 1], wo[:, 0]) / (2 * np.pi), 1.0)
+        b = (u * bins_u).astype(np.int64) * bins_v + np.minimum((v * bins_v).astype(np.int64), bins_v - 1)
+        w = 1.0 / (0.5 * INV_4PI + 0.5 * q.astype(np.float64))
+        n = len(q)
+        s1 = np.bincount(b, weights=w, minlength=k) / n
+        s2 = np.bincount(b, weights=w * w, minlength=k) / n
+        return s1, (s2 - s1 * s1) / n
+
+    m_g, v_g = per_bin(wo_guide, pdf_guide)
+    m_u, v_u = per_bin(wo_uniform, pdf_at_uniform)
+    estimate, var = 0.5 * (m_g + m_u), 0.25 * (v_g + v_u)
+    z2 = (estimate - 4 * np.pi / k) ** 2 / np.maximum(var, 1e-300)
+    stat = float(np.sum(z2))
+    return stat, k, float(stats.chi2.sf(stat, k))
+
+
+def pdf_integral(pdf_guide, pdf_at_uniform) -> float:
+    """∫pdf over the sphere by MIS of the guide's own samples and as many uniform ones (balance
+    heuristic): every weight q/((u + q)/2) is at most 2, so spikes cost no variance."""
+    q = np.concatenate([pdf_guide, pdf_at_uniform]).astype(np.float64)
+    return float(np.mean(q / (0.5 * INV_4PI + 0.5 * q)))
+
+
+def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significance: float = 1e-3) -> list[str]:
+    """Everything wrong with the guide's sampler and pdf at the fit's query point: the χ² of samples
+    against their pdf (:func:`mixture_chi2`), ∫pdf = 1 within 1 %, pdf(sample) equal to the
+    returned pdf, no zero or non-finite pdf or sample, pdf > 0 where the target has its mass
+    (all but 10 %; see the comment below)."""
+    problems = []
+    rng = np.random.default_rng(7)
+    u2 = mi.Point2f(rng.random((2, sample_count)).astype(np.float32))
+    wo_dr, pdf_dr = guide.sample(query(fit, sample_count), u2, mi.Bool(True))
+
+    def pdf(w):
+        return guide.pdf(query(fit, dr.width(w)), w, mi.Bool(True))
+
+    wo, given = np.array(wo_dr, np.float64).T, np.array(pdf_dr, np.float64)
+    again = np.array(pdf(wo_dr), np.float64)
+    finite = np.all(np.isfinite(wo), axis=1) & np.isfinite(given) & (given > 0)
+    if not finite.all():
+        problems.append(f"{np.mean(~finite):.3%} of samples have a non-finite direction or a pdf that is not > 0")
+    wo, given, again = wo[finite], given[finite], again[finite]
+    # A guide may recompute its coordinates from the direction (DF: u from z, a float round trip that
+    # its 2^11-frequency triangle wave amplifies), so a few samples may differ by more than 1e-4
+    # relative; a pdf that is simply a different function differs almost everywhere.
+    mismatch = np.mean(~(np.abs(again - given) <= 1e-4 * given))
+    if not mismatch < 1e-3:
+        problems.append(f"pdf(sample) differs from the returned pdf for {mismatch:.2%} of samples")
+    d = rng.normal(size=(len(given), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    values = np.array(pdf(mi.Vector3f(np.ascontiguousarray(d.T, np.float32))), np.float64)
+    if len(given) and np.all(np.isfinite(values)):
+        stat, dof, p = mixture_chi2(wo, given, d, values)
+        if not p > significance:
+            problems.append(f"χ² rejected: {stat:.1f} for {dof} bins, p = {p:.2e}")
+        integral = pdf_integral(given, values)
+        if not abs(integral - 1) < 0.01:
+            problems.append(f"∫pdf = {integral:.4f}")
+    target = fit.target(d)
+    if not np.all(np.isfinite(values)):
+        problems.append(f"pdf not finite at {np.mean(~np.isfinite(values)):.2%} of directions")
+    else:
+        # Share of the target's mass where the guide cannot sample. Not required to be 0, because the
+        # tracer always mixes in the BSDF (alpha > 0), which covers it; measured after these fits:
+        # PPG 0.32 % on the grazing lobe (D-tree leaves that got no record in their building iteration),
+        # DF-L 4.8 % on the small bright light (saturated softmax: neighbouring bins underflow to exactly
+        # 0 in float32). Missing a whole light (35 % of two-lights' mass) fails.
+        missed = float(target[values <= 0].sum() / target.sum())
+        if not missed < 0.1:
+            problems.append(f"pdf is 0 where {missed:.2%} of the target's mass lies")
+    return problems

@@ -1,0 +1,131 @@
+"""Contract tests generated from the registry: every registered method and variant, no method-specific
+code. A new entry in ``methods.REGISTRY`` is tested here without a line added.
+
+* sampler vs pdf (χ²), ∫pdf = 1, pdf(sample) = returned pdf, pdf > 0 where the target's mass is, after a
+  short fit on each of four synthetic incident-radiance targets (``tests/contract.py``);
+* bad training records (NaN, Inf, negative, zero pdf, 1e30) are survived: the guide stays finite;
+* unbiased through the shared tracer after a real training run: the furnace against its analytic
+  value and the Cornell box against a native reference (z-tests of ``tests/stats.py``);
+* tests of the tests: a guide whose pdf is wrong and one that emits NaN fail the sampler checks.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from harness import scenes
+from harness.backend import init
+
+mi = init()
+import drjit as dr  # noqa: E402
+
+import methods  # noqa: E402
+from contract import TARGETS, Fit, fitted, query, sampler_problems  # noqa: E402
+from guides import LobeGuide  # noqa: E402
+from harness.reference import render_native  # noqa: E402
+from harness.runner import learn_from_pass  # noqa: E402
+from harness.tracer import Tracer, TracerConfig  # noqa: E402
+from stats import assert_unbiased, pass_stats  # noqa: E402
+
+GUIDED = [name for name in methods.names() if not methods.get(name).bsdf_only]
+
+
+@functools.lru_cache(maxsize=None)
+def _box(res=8):
+    return scenes.load("cornell-box", res, res)[0]
+
+
+# What the contract found and this change may not alter (results must stay identical): strict, so the
+# entry must go once the method is fixed.
+KNOWN_FAILURES = {
+    ("df-l-nc", "two-lights"): "DF without cache: within 60 Adam steps at lr 3e-2 the θ-logits span 60 units, "
+                               "so the second light gets pdf exactly 0 (38.5 % of the target's mass)",
+}
+
+
+def _cases():
+    for name in GUIDED:
+        for target in TARGETS:
+            reason = KNOWN_FAILURES.get((name, target))
+            marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
+            yield pytest.param(name, target, marks=marks, id=f"{name}-{target}")
+
+
+@pytest.mark.parametrize("name,target", list(_cases()))
+def test_sampler_matches_pdf_after_a_short_fit(name, target):
+    fit = Fit(_box(), target)
+    guide = fitted(methods.create(name), fit)
+    assert sampler_problems(guide, fit) == []
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "negative", "zero-pdf", "huge"])
+@pytest.mark.parametrize("name", GUIDED)
+def test_bad_records_leave_the_guide_finite(name, bad):
+    fit = Fit(_box(), "two-lights", passes=2, n=20_000, bad=bad)
+    guide = fitted(methods.create(name), fit)
+    n = 50_000
+    u2 = mi.Point2f(np.random.default_rng(2).random((2, n)).astype(np.float32))
+    wo, pdf = guide.sample(query(fit, n), u2, mi.Bool(True))
+    back = guide.pdf(query(fit, n), wo, mi.Bool(True))
+    for label, x in (("sampled direction", np.array(wo)), ("sample pdf", np.array(pdf)), ("pdf", np.array(back))):
+        assert np.all(np.isfinite(x)), f"{name} after {bad} records: non-finite {label}"
+    assert np.all(np.array(pdf) > 0)
+
+
+# ---- tests of the tests ----------------------------------------------------------------------------------
+class WrongPdfGuide(LobeGuide):
+    """Samples the lobe but reports a pdf 30 % too high on one hemisphere."""
+
+    def pdf(self, query, wo, active):
+        return super().pdf(query, wo, active) * dr.select(wo.z > 0, 1.3, 1.0)
+
+
+class NaNGuide(LobeGuide):
+    def pdf(self, query, wo, active):
+        p = super().pdf(query, wo, active)
+        return dr.select(dr.arange(mi.UInt32, dr.width(wo)) % 97 == 0, dr.nan, p)
+
+
+@pytest.mark.parametrize("cls,expect", [(WrongPdfGuide, "χ² rejected"), (NaNGuide, "non-finite|not finite")])
+def test_broken_guides_fail_the_sampler_checks(cls, expect):
+    import re
+    fit = Fit(_box(), "two-lights")
+    problems = sampler_problems(fitted(cls(), fit), fit, sample_count=200_000)
+    assert problems and any(re.search(expect, p) for p in problems), problems
+    assert sampler_problems(fitted(LobeGuide(), fit), fit, sample_count=200_000) == []   # the intact guide passes
+
+
+# ---- unbiased through the tracer ---------------------------------------------------------------------------
+def _trained(name, scene, passes=4, spp=4, nee=True):
+    tracer = Tracer(scene, TracerConfig(nee=nee, russian_roulette=False), methods.create(name))
+    if tracer.guide.needs_training:
+        for i in range(passes):
+            learn_from_pass(tracer.guide, tracer.render_pass(spp, 500 + i, collect=True,
+                                                             moments=tracer.guide.image_moments))
+        tracer.guide.end_training()
+    return tracer
+
+
+@pytest.mark.parametrize("name", methods.names())
+def test_unbiased_on_the_furnace(name):
+    scene = scenes.load("furnace", 8, 8)[0]
+    t = _trained(name, scene, passes=3)
+    mean, se, _, _ = pass_stats(np.stack([t.render_pass(16, 900 + i).image for i in range(8)]).astype(np.float64), 4)
+    expected = scenes.furnace_expected(7)
+    assert np.all(np.abs(mean - expected) < 3 * se + 1e-5 * expected), (name, mean, expected, se)
+
+
+@functools.lru_cache(maxsize=None)
+def _box_reference(res):
+    s = _box(res)
+    return np.stack([render_native(s, 7, 256, progress=False, seed_offset=7000 + 16 * i) for i in range(16)])
+
+
+@pytest.mark.parametrize("name", methods.names())
+def test_unbiased_on_the_cornell_box(name):
+    res = 24
+    t = _trained(name, _box(res))
+    ours = np.stack([t.render_pass(16, 900 + i).image for i in range(48)]).astype(np.float64)
+    assert_unbiased(ours, _box_reference(res).astype(np.float64), label=name)
