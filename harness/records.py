@@ -163,7 +163,7 @@ class RecordBuilder:
                 continue
             merged = chunks[0] if len(chunks) == 1 else _concat(chunks)
             dr.eval(merged)
-            setattr(rec, name, merged)
+            rec.set(name, merged)
             size = dr.width(merged)
         rec.size = size
         counts["kept"] = size

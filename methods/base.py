@@ -69,29 +69,56 @@ class GuideVertex:
 
 
 @dataclass
+class NextVertex:
+    """The vertex x_{k+1} that each record's ray reached (for radiance caches: DF's NRC)."""
+    query: Any = None                # True where it is a surface with a smooth lobe (False: a miss, a
+                                     # delta-only surface, a path stopped by Russian roulette)
+    p: Any = None
+    n: Any = None                    # shading normal
+    roughness: Any = None            # as Query.roughness; 0 at misses
+    albedo_diffuse: Any = None
+    albedo_specular: Any = None
+    Le: Any = None                   # its emission as ``record_target`` counts it, / β_{k+1} (Li = Le + the rest)
+
+
+@dataclass
+class NeeSample:
+    """The light sample drawn at each record's vertex x_k."""
+    wo: Any = None                   # direction to the light
+    pdf: Any = None                  # its solid-angle pdf; 0 where there was none (delta lights, no NEE)
+    Li: Any = None                   # Le·w_l, MIS-weighted as rendered
+    bsdf_cos: Any = None             # f·cos towards it
+
+
+# record-field names a guide asks for -> (group attribute, field within it)
+_GROUPS = {**{f: ("next", f[len("next_"):]) for f in NEXT_VERTEX_FIELDS},
+           **{f: ("nee", f[len("nee_"):]) for f in NEE_SAMPLE_FIELDS}}
+_GROUP_TYPES = {"next": NextVertex, "nee": NeeSample}
+
+
+@dataclass
 class Records:
     """Training records of one pass: one row per guided, non-delta vertex x_k whose path went on.
+    Three groups of fields, each present only when the guide asked for one of its fields
+    (``record_fields``, flat names: ``"pdf"``, ``"next_p"``, ``"nee_pdf"``):
 
-    ``Li`` is the incident radiance estimate arriving along ``wo`` (RGB), *not* divided by ``pdf``;
-    ``pdf`` is the mixture pdf that produced ``wo``; ``bsdf_cos`` is f(wi, wo)·|cos| (RGB). Fields a
-    method did not ask for are None. ``counts`` says how many candidate records were dropped and why.
+    * **basic**: ``p``, ``n``, ``wi``, ``wo``; ``pdf``, the mixture pdf that produced ``wo``;
+      ``bsdf_cos`` = f(wi, wo)·|cos| (RGB); ``Li``, the incident radiance estimate along ``wo`` (RGB),
+      *not* divided by ``pdf``; ``bounce``; ``sample_index``, the lane: pixel ``sample_index // spp``
+      in row-major order. Then, per vertex: ``beta``, the throughput after sampling wo (β_{k+1},
+      before Russian roulette, so ``Li * beta`` is the record's contribution to its pixel sample);
+      ``pdf_bsdf`` / ``pdf_guide``, the two mixture components at wo (``pdf_guide`` 0 for unguided
+      sampling); ``roughness``, what ``Query.roughness`` carries (the microfacet alpha of a glossy
+      lobe, principled: roughness²; 1 for a diffuse BSDF without a glossy lobe; 0 for delta-only
+      BSDFs), sent also where the tracer leaves it out of the queries (an all-diffuse scene: 1 on every
+      record); ``albedo_diffuse`` / ``albedo_specular``, the BSDF's reflectances (0 where it has none);
+      ``Ls_nee``, the NEE radiance found *at* x_k divided by β_k (it belongs to x_k's outgoing
+      radiance, never to ``Li``);
+    * **next** (:class:`NextVertex`): the vertex the record's ray reached;
+    * **nee** (:class:`NeeSample`): the light sample drawn at x_k.
 
-    Optional fields: ``beta`` is the throughput after sampling wo (β_{k+1}, before Russian roulette,
-    so ``Li * beta`` is the record's contribution to its pixel sample); ``pdf_bsdf`` / ``pdf_guide``
-    are the two mixture components at wo (``pdf_guide`` 0 for unguided sampling); ``roughness`` is
-    what ``Query.roughness`` carries (the microfacet alpha of a glossy lobe, principled: roughness²;
-    1 for a diffuse BSDF without a glossy lobe; 0 for delta-only BSDFs), sent also where the tracer
-    leaves it out of the queries (an all-diffuse scene: 1 on every record); ``albedo_diffuse`` /
-    ``albedo_specular`` are
-    the BSDF's diffuse and specular reflectance (0 where it has none); ``Ls_nee`` is the NEE radiance
-    found *at* x_k divided by β_k (it belongs to x_k's outgoing radiance, never to ``Li``).
-    ``next_*`` describe the vertex x_{k+1} that wo hit: ``next_query`` is True where it is a surface
-    with a smooth lobe (False for misses, delta-only surfaces and paths stopped by Russian roulette),
-    ``next_Le`` its emission as ``record_target`` counts it, divided by β_{k+1} (so Li = next_Le +
-    what came after), and position, shading normal, roughness (0 at misses) and albedos as above. ``nee_*`` describe
-    the light sample drawn at x_k: its direction, solid-angle pdf (0 where there was none, for delta
-    lights, or in a pass without NEE), radiance Le·w_l (MIS-weighted as rendered) and f·cos there. ``sample_index``
-    is the lane: pixel ``sample_index // spp`` in row-major order.
+    :meth:`get` and :meth:`numpy` use the flat names. ``counts`` says how many candidate records the
+    tracer dropped and why.
     """
     p: Any = None
     n: Any = None
@@ -109,30 +136,50 @@ class Records:
     albedo_diffuse: Any = None
     albedo_specular: Any = None
     Ls_nee: Any = None
-    next_query: Any = None
-    next_p: Any = None
-    next_n: Any = None
-    next_roughness: Any = None
-    next_albedo_diffuse: Any = None
-    next_albedo_specular: Any = None
-    next_Le: Any = None
-    nee_wo: Any = None
-    nee_pdf: Any = None
-    nee_Li: Any = None
-    nee_bsdf_cos: Any = None
+    next: NextVertex | None = None
+    nee: NeeSample | None = None
     size: int = 0
     spp: int = 0            # samples per pixel of the pass that produced the records
     counts: dict = dataclasses.field(default_factory=dict)
 
+    @classmethod
+    def from_fields(cls, size: int = 0, spp: int = 0, counts: dict | None = None, **fields) -> "Records":
+        """Records from flat field names (``next_p=...``, ``nee_pdf=...``), e.g. hand-made ones."""
+        rec = cls(size=size, spp=spp, counts=dict(counts or {}))
+        for name, value in fields.items():
+            rec.set(name, value)
+        return rec
+
+    def get(self, name: str):
+        """The field a guide asks for by its flat name; None where it was not recorded."""
+        if name in _GROUPS:
+            group, field = _GROUPS[name]
+            part = getattr(self, group)
+            return None if part is None else getattr(part, field)
+        if name not in RECORD_FIELDS:
+            raise KeyError(f"unknown record field '{name}'")
+        return getattr(self, name)
+
+    def set(self, name: str, value) -> None:
+        if name in _GROUPS:
+            group, field = _GROUPS[name]
+            if getattr(self, group) is None:
+                setattr(self, group, _GROUP_TYPES[group]())
+            setattr(getattr(self, group), field, value)
+        elif name in RECORD_FIELDS:
+            setattr(self, name, value)
+        else:
+            raise KeyError(f"unknown record field '{name}'")
+
     def numpy(self) -> dict:
-        """Host copies of the present fields, (N,) or (N, C) NumPy arrays (Dr.Jit gives (C, N))."""
+        """Host copies of the present fields by flat name, (N,) or (N, C) NumPy arrays (Dr.Jit gives (C, N))."""
         import numpy as np
         out = {}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name in RECORD_FIELDS and value is not None:
+        for name in RECORD_FIELDS:
+            value = self.get(name)
+            if value is not None:
                 a = np.array(value)
-                out[f.name] = a.T if a.ndim == 2 else a
+                out[name] = a.T if a.ndim == 2 else a
         return out
 
 
@@ -171,8 +218,10 @@ class UpdateResult:
 
     ``image_group`` files the pass's image under that key for :meth:`Guide.combine_images` (PPG: its
     iteration); time a guide spends on an auxiliary cache (DF's radiance cache) is reported apart from
-    the method's own training, so tables can show it as its own column; ``stats`` are numbers to log."""
+    the method's own training, so tables can show it as its own column; ``rejected`` counts the records
+    it had to drop, so bad training data is never silently ignored; ``stats`` are numbers to log."""
     image_group: Any = "training"
+    rejected: int = 0               # records of the pass the guide could not use (non-finite, pdf <= 0, ...)
     cache_train_seconds: float = 0.0
     cache_query_seconds: float = 0.0
     stats: dict = dataclasses.field(default_factory=dict)

@@ -308,18 +308,20 @@ class DistributionFactorization(Guide):
     def update(self, records) -> dict:
         self.stats["passes"] += 1
         spp = max(int(records.spp or 1), 1)
+        dropped_before = self.stats["dropped_nonfinite"]
         batch = self._select(records)
+        rejected = self.stats["dropped_nonfinite"] - dropped_before
         if batch is None:
             self.stats["skipped_passes"] += 1
             print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
-            return UpdateResult(stats={"skipped": 1})
+            return UpdateResult(rejected=rejected, stats={"skipped": 1})
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         if self.nrc is not None:
             F = self._nrc_targets(batch, spp)
         else:
             F = (batch["bsdf_cos"] * batch["Li"]).mean(dim=1)
         self._df_steps(batch, F, spp)
-        return UpdateResult(cache_train_seconds=self.timing["cache_train_seconds"],
+        return UpdateResult(rejected=rejected, cache_train_seconds=self.timing["cache_train_seconds"],
                             cache_query_seconds=self.timing["cache_query_seconds"],
                             stats={"loss": self.last_loss, "df_steps": self.stats["df_steps"]})
 
@@ -332,7 +334,7 @@ class DistributionFactorization(Guide):
             return None
 
         def tensor(name):
-            value = getattr(records, name)
+            value = records.get(name)
             if value is None:
                 return None
             x = value.torch().to(self.device)

@@ -6,8 +6,8 @@ asks for), then its sampler and pdf are examined at one query. ``tests/test_cont
 over the registry, and over deliberately broken guides to show that they can fail.
 
 Fixture hook: a guide class may define ``contract_fit(self, fit)`` to replace the default fit
-(:func:`default_fit`: ``passes`` updates on synthetic records, then ``end_training``), e.g. a method
-that trains from something other than records; nothing else is method-specific.
+(:func:`default_fit`: ``prepare``, ``passes`` updates on synthetic records, then ``end_training``),
+e.g. a method that trains from something other than records; nothing else is method-specific.
 """
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, ba
     c3 = lambda a: mi.Color3f(np.ascontiguousarray(np.broadcast_to(a, (n, 3)).T, np.float32))  # noqa: E731
     f1 = lambda a: mi.Float(np.ascontiguousarray(np.broadcast_to(a, (n,)), np.float32))  # noqa: E731
     up = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
-    return Records(
+    return Records.from_fields(
         p=mi.Point3f(f3(p)), n=f3(up), wi=f3(up), wo=f3(wo), pdf=f1(pdf), bsdf_cos=c3(1.0), Li=c3(Li),
         bounce=mi.UInt32(np.zeros(n, np.uint32)), sample_index=mi.UInt32(rng.integers(0, pixels * spp, n).astype(np.uint32)),
         beta=c3(1.0), pdf_bsdf=f1(INV_4PI), pdf_guide=f1(0.0), roughness=f1(1.0), albedo_diffuse=c3(0.5),
@@ -110,17 +110,23 @@ class Fit:
         return synthetic_records(self.target, self.n, self.p0, self.spread, self.rng, self.spp, self.width * self.height, bad)
 
 
-def default_fit(guide, fit: Fit) -> dict:
-    """``passes`` training passes of synthetic records through the training protocol, then the freeze.
-    Returns the update results' stats merged."""
-    from harness.analysis import analyze
-    guide.prepare(fit.scene, analyze(fit.scene))
+def train_on_synthetic(guide, fit: Fit) -> list:
+    """``passes`` training passes of synthetic records through the training protocol (the first one
+    poisoned when ``fit.bad`` is set), then the freeze; returns the UpdateResults."""
     image = np.ones((fit.height, fit.width, 3), np.float32)
+    results = []
     for i in range(fit.passes):
         guide.observe_pass(image, fit.spp)
-        guide.update(fit.records(bad=fit.bad if i == 0 else None))
+        results.append(guide.update(fit.records(bad=fit.bad if i == 0 else None)))
     guide.end_training()
-    return {}
+    return results
+
+
+def default_fit(guide, fit: Fit) -> list:
+    """``prepare`` on the fit's scene, then :func:`train_on_synthetic`."""
+    from harness.analysis import analyze
+    guide.prepare(fit.scene, analyze(fit.scene))
+    return train_on_synthetic(guide, fit)
 
 
 def fitted(guide, fit: Fit):

@@ -3,7 +3,8 @@ code. A new entry in ``methods.REGISTRY`` is tested here without a line added.
 
 * sampler vs pdf (χ²), ∫pdf = 1, pdf(sample) = returned pdf, pdf > 0 where the target's mass is, after a
   short fit on each of four synthetic incident-radiance targets (``tests/contract.py``);
-* bad training records (NaN, Inf, negative, zero pdf, 1e30) are survived: the guide stays finite;
+* bad training records (NaN, Inf, negative, zero pdf, 1e30): the unusable ones are counted
+  (``UpdateResult.rejected``), guide and image stay finite;
 * unbiased through the shared tracer after a real training run: the furnace against its analytic
   value and the Cornell box against a native reference (z-tests of ``tests/stats.py``);
 * tests of the tests: a guide whose pdf is wrong and one that emits NaN fail the sampler checks.
@@ -22,7 +23,7 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 import methods  # noqa: E402
-from contract import TARGETS, Fit, fitted, query, sampler_problems  # noqa: E402
+from contract import TARGETS, Fit, fitted, query, sampler_problems, train_on_synthetic  # noqa: E402
 from guides import LobeGuide  # noqa: E402
 from harness.reference import render_native  # noqa: E402
 from harness.runner import learn_from_pass  # noqa: E402
@@ -62,9 +63,15 @@ def test_sampler_matches_pdf_after_a_short_fit(name, target):
 
 @pytest.mark.parametrize("bad", ["nan", "inf", "negative", "zero-pdf", "huge"])
 @pytest.mark.parametrize("name", GUIDED)
-def test_bad_records_leave_the_guide_finite(name, bad):
+def test_bad_records_are_counted_and_leave_guide_and_image_finite(name, bad):
     fit = Fit(_box(), "two-lights", passes=2, n=20_000, bad=bad)
-    guide = fitted(methods.create(name), fit)
+    tracer = Tracer(fit.scene, TracerConfig(), methods.create(name))   # prepares the guide
+    guide = tracer.guide
+    results = train_on_synthetic(guide, fit)
+    if bad in ("nan", "inf", "zero-pdf"):   # unusable for any method; negative and 1e30 may be kept
+        assert sum(r.rejected for r in results) > 0, f"{name}: {bad} records were not counted as rejected"
+    image = tracer.render_pass(4, 11).image
+    assert np.all(np.isfinite(image)), f"{name} after {bad} records: non-finite pixels"
     n = 50_000
     u2 = mi.Point2f(np.random.default_rng(2).random((2, n)).astype(np.float32))
     wo, pdf = guide.sample(query(fit, n), u2, mi.Bool(True))

@@ -260,7 +260,7 @@ def test_bad_records_are_dropped_counted_and_never_reach_the_networks():
     pdf = rng.uniform(0.1, 1.0, n).astype(np.float32)
     pdf[30:40] = 0.0
     pdf[40:50] = np.nan
-    rec = Records(p=mi.Point3f(rng.uniform(-0.9, 0.9, (3, n)).astype(np.float32)), n=mi.Vector3f(unit),
+    rec = Records.from_fields(p=mi.Point3f(rng.uniform(-0.9, 0.9, (3, n)).astype(np.float32)), n=mi.Vector3f(unit),
                   wi=mi.Vector3f(unit), wo=mi.Vector3f(-unit), pdf=mi.Float(pdf), Li=mi.Color3f(Li),
                   bsdf_cos=mi.Color3f(np.full((3, n), 0.2, np.float32)), bounce=mi.UInt32(np.zeros(n, np.uint32)),
                   sample_index=mi.UInt32(np.arange(n, dtype=np.uint32)), roughness=mi.Float(np.zeros(n, np.float32)),

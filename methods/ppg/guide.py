@@ -166,8 +166,9 @@ class PPG(Guide):
     def update(self, records) -> dict:
         import mitsuba as mi
         group = self.iteration                  # the iteration that rendered this pass
+        rejected_before = self.stats["rejected"]
         if records.size and not self.fallback:
-            if self._pass_nee and records.nee_pdf is not None:
+            if self._pass_nee and records.nee is not None:
                 # kickstart with NEE: every record at weight 0.5, plus one record per light sample
                 self._train(records, weight_scale=0.5)
                 nee = self._nee_records(records)
@@ -181,7 +182,8 @@ class PPG(Guide):
         self._spp_total += self._spp
         if self.passes_in_iteration >= 2 ** self.iteration:
             self._finish_iteration()
-        return UpdateResult(image_group=group, stats={"iteration": self.iteration,
+        return UpdateResult(image_group=group, rejected=self.stats["rejected"] - rejected_before,
+                            stats={"iteration": self.iteration,
                                                       "leaves": int((self.stree.child[:, 0] < 0).sum())})
 
     @staticmethod
@@ -190,13 +192,14 @@ class PPG(Guide):
         "throughput" β_k·f·cos/p_l is not recorded, so β is 1 (the anti-firefly test is skipped)."""
         import drjit as dr
         import mitsuba as mi
-        idx = dr.compress(records.nee_pdf > 0)
+        nee = records.nee
+        idx = dr.compress(nee.pdf > 0)
         m = dr.width(idx)
         if m == 0:
             return None
         take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
-        return Records(p=take(records.p), wo=take(records.nee_wo), pdf=take(records.nee_pdf), Li=take(records.nee_Li),
-                       bsdf_cos=take(records.nee_bsdf_cos), beta=dr.full(mi.Color3f, 1.0, m),
+        return Records(p=take(records.p), wo=take(nee.wo), pdf=take(nee.pdf), Li=take(nee.Li),
+                       bsdf_cos=take(nee.bsdf_cos), beta=dr.full(mi.Color3f, 1.0, m),
                        pdf_guide=dr.zeros(mi.Float, m), pdf_bsdf=dr.zeros(mi.Float, m),
                        sample_index=take(records.sample_index), size=m, spp=records.spp)
 
