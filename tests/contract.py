@@ -32,10 +32,10 @@ def _cone(d, axis, cos_max, value):
 
 
 # incident radiance along direction d (N, 3) -> (N,); every target is > 0 everywhere. Shapes, not
-# scales: :func:`_normalised` gives each a mean of 1 over the sphere (radiance of order 1 to 100),
-# because DF's loss weights grow with the radiance (F/p) and on a target of peak 1000 its softmax
-# saturates, leaving a whole light at pdf 0 (measured: 40 % of the target's mass for DF-L without
-# cache); that is a property of the method at such radiance, recorded, not a sampler bug.
+# scales: :func:`_normalised` gives each a mean of 1 over the sphere (peaks of order 10 to 100).
+# DF's loss weights grow with the radiance (F/p), and at the raw scale (a peak of 1000) its softmax
+# saturated in this fit: DF-L left 1.6 % of the small light's mass at pdf 0, DF-L without cache 40 %
+# of two-lights'. DF without cache saturates even at mean 1 (KNOWN_FAILURES in test_contract.py).
 _SHAPES = {
     "small-bright-light": lambda d: _cone(d, _unit(0.3, 0.5, 0.8), 0.995, 1000.0) + 0.05,
     "two-lights": lambda d: _cone(d, _unit(-0.6, 0.2, 0.7), 0.99, 300.0) + _cone(d, _unit(0.5, -0.7, -0.2), 0.98, 80.0)
@@ -184,7 +184,7 @@ def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significanc
     """Everything wrong with the guide's sampler and pdf at the fit's query point: the χ² of samples
     against their pdf (:func:`mixture_chi2`), ∫pdf = 1 within 1 %, pdf(sample) equal to the
     returned pdf, no zero or non-finite pdf or sample, pdf > 0 where the target has its mass
-    (all but 10 %; see the comment below)."""
+    (all but 0.1 %)."""
     problems = []
     rng = np.random.default_rng(7)
     u2 = mi.Point2f(rng.random((2, sample_count)).astype(np.float32))
@@ -219,12 +219,10 @@ def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significanc
     if not np.all(np.isfinite(values)):
         problems.append(f"pdf not finite at {np.mean(~np.isfinite(values)):.2%} of directions")
     else:
-        # Share of the target's mass where the guide cannot sample. Not required to be 0, because the
-        # tracer always mixes in the BSDF (alpha > 0), which covers it; measured after these fits:
-        # PPG 0.32 % on the grazing lobe (D-tree leaves that got no record in their building iteration),
-        # DF-L 4.8 % on the small bright light (saturated softmax: neighbouring bins underflow to exactly
-        # 0 in float32). Missing a whole light (35 % of two-lights' mass) fails.
+        # Share of the target's mass where the guide cannot sample. 0.00 % for PPG, VAPG, DF-N and DF-L
+        # after these fits (400k directions); a little is allowed, because a D-tree leaf that got no
+        # record in its building iteration has pdf 0 and the BSDF share of the mixture covers it.
         missed = float(target[values <= 0].sum() / target.sum())
-        if not missed < 0.1:
+        if not missed < 1e-3:
             problems.append(f"pdf is 0 where {missed:.2%} of the target's mass lies")
     return problems

@@ -40,9 +40,11 @@ def _box(res=8):
 
 # What the contract found and this change may not alter (results must stay identical): strict, so the
 # entry must go once the method is fixed.
+_DF_SATURATES = ("DF without cache: in this 60-step fit (Adam, lr 3e-2) its θ-logits saturate, so the softmax "
+                 "underflows to exactly 0 in float32 over part of the target: {}")
 KNOWN_FAILURES = {
-    ("df-l-nc", "two-lights"): "DF without cache: within 60 Adam steps at lr 3e-2 the θ-logits span 60 units, "
-                               "so the second light gets pdf exactly 0 (38.5 % of the target's mass)",
+    ("df-l-nc", "two-lights"): _DF_SATURATES.format("the second light, 38.6 % of the target's mass"),
+    ("df-l-nc", "small-bright-light"): _DF_SATURATES.format("1.8 % of the target's mass"),
 }
 
 
