@@ -141,7 +141,7 @@ def query(fit: Fit, n: int) -> Query:
     return Query(p=p, n=up, wi=up, roughness=None)
 
 
-def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 16, bins_v: int = 8):
+def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 64, bins_v: int = 32):
     """χ² of a sampler against the pdf q it reports, without integrating q over bins.
 
     Half the samples come from the guide, half uniformly from the sphere (u = 1/4 pi); every sample
@@ -151,7 +151,9 @@ def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 
     quadrature gets wrong for piecewise-constant pdfs with cells finer than a bin). Weights are at
     most 8 pi, and every bin holds uniform samples, so each bin's standard error is reliable even
     where q is tiny. Returns (statistic, bins, p-value); the statistic is Σ z² over equal-area bins of
-    the z-up square, compared with χ²(bins)."""
+    the z-up square, compared with χ²(bins). Bins must be small against the lobes tested: a sampler
+    whose κ is 5 % off on a κ = 200 vMF lobe gives p = 0.017 with 16 x 8 bins and p = 7e-27 with the
+    default 64 x 32 (1M samples; a correct one: p = 0.57 and 0.61)."""
     from scipy import stats
     k = bins_u * bins_v
 

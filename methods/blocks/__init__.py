@@ -9,7 +9,9 @@
   triangle-wave and frequency encodings;
 * :mod:`methods.blocks.mlp`: bias-free MLPs fed explicit constant-one padding (tiny-cuda-nn layout);
 * :mod:`methods.blocks.training`: masked (sparse) Adam, the zero-started EMA and the guarded train step;
-* :mod:`methods.blocks.batches`: batch plans (records of a pass -> optimizer steps).
+* :mod:`methods.blocks.batches`: batch plans (records of a pass -> optimizer steps);
+* :mod:`methods.blocks.vmf`: von Mises–Fisher lobes and mixtures (pdf, sampling, closed-form product)
+  in forms that hold at every concentration, NPM's distribution.
 
 Importing this package imports nothing heavy; the PyTorch modules import torch themselves, so a
 Dr.Jit-only method never pulls it in.

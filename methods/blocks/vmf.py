@@ -1,0 +1,100 @@
+"""von Mises–Fisher lobes and mixtures on the sphere (PyTorch, dtype-generic), in forms that hold at
+every concentration κ: the parametric distribution of NPM (Dong, Wang, Li, SIGGRAPH 2023), usable by
+any method that predicts lobes.
+
+* lobe: vMF(ω; μ, κ) = C(κ)·exp(κ(μ·ω − 1)), C(κ) = κ / (2π(1 − e^{−2κ})), evaluated in log form
+  log C = log κ − log 2π − log(−expm1(−2κ)) (accurate down to tiny κ, where it tends to −log 4π); the
+  exponent is clamped to ≤ 0; below κ = 1e-5 the lobe is the uniform 1/(4π);
+* mixture: log q(ω) = logsumexp_k(log w_k + log vMF_k(ω));
+* sampling: a lobe by its weight (one uniform against the cumulative weights, index clamped against
+  round-off), then cos θ = 1 + log1p(ξ₁(e^{−2κ} − 1))/κ (clamped to [−1, 1]) and φ = 2πξ₂ around μ, a
+  uniform sphere sample below κ = 1e-5; the returned pdf is the *mixture's* pdf at the sample;
+* product of two lobes in closed form (NPM's cosine-aware sampling multiplies every lobe by a vMF
+  stand-in for the clamped cosine): m = κ_a μ_a + κ_b μ_b, κ' = |m|, μ' = m/κ', and
+  vMF_a·vMF_b = s·vMF(μ', κ') with log s = log C(κ_a) + log C(κ_b) − log C(κ') + κ_a(μ'·μ_a − 1) +
+  κ_b(μ'·μ_b − 1). Near-antipodal pairs (κ' < 1e-3) take κ' = 0 and μ' = μ_a, with C = 1/(4π) below
+  κ = 1e-3: then the identity is approximate, its exponent off by at most 2κ'.
+
+Shapes: lobes along the last-but-one axis, (B, K, 3) directions and (B, K) κ and weights.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+UNIFORM_KAPPA = 1e-5          # below: the lobe is uniform
+PRODUCT_UNIFORM_KAPPA = 1e-3  # the product's threshold for C(κ) = 1/(4π) and for κ' = 0
+LOG_4PI = math.log(4.0 * math.pi)
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def log_normalisation(kappa: torch.Tensor, uniform_below: float = UNIFORM_KAPPA) -> torch.Tensor:
+    """log C(κ), C(κ) = κ / (2π(1 − e^{−2κ})); −log 4π below ``uniform_below``."""
+    k = kappa.clamp(min=uniform_below)
+    value = torch.log(k) - LOG_2PI - torch.log(-torch.expm1(-2.0 * k))
+    return torch.where(kappa < uniform_below, torch.full_like(value, -LOG_4PI), value)
+
+
+def lobe_log_pdf(wo: torch.Tensor, mu: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
+    """log vMF(ω; μ, κ) for ω (B, 3) and lobes μ (B, K, 3), κ (B, K) -> (B, K)."""
+    cos = (mu * wo[:, None, :]).sum(dim=-1)
+    exponent = torch.clamp(kappa * (cos - 1.0), max=0.0)
+    return log_normalisation(kappa) + torch.where(kappa < UNIFORM_KAPPA, torch.zeros_like(exponent), exponent)
+
+
+def mixture_log_pdf(wo, weights, mu, kappa) -> torch.Tensor:
+    """log q(ω) of the mixture with weights (B, K) (summing to 1) -> (B,)."""
+    return torch.logsumexp(torch.log(weights.clamp(min=1e-38)) + lobe_log_pdf(wo, mu, kappa), dim=-1)
+
+
+def _frame(mu: torch.Tensor):
+    """An orthonormal basis (s, t) perpendicular to unit vectors mu (B, 3) (Duff et al. 2017)."""
+    x, y, z = mu[:, 0], mu[:, 1], mu[:, 2]
+    sign = torch.where(z >= 0, torch.ones_like(z), -torch.ones_like(z))
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    s = torch.stack([1.0 + sign * x * x * a, sign * b, -sign * x], dim=1)
+    t = torch.stack([b, sign + y * y * a, -y], dim=1)
+    return s, t
+
+
+def sample_lobe(mu: torch.Tensor, kappa: torch.Tensor, xi1: torch.Tensor, xi2: torch.Tensor) -> torch.Tensor:
+    """Directions (B, 3) from lobes μ (B, 3), κ (B,) with uniforms ξ₁, ξ₂ (B,)."""
+    k = kappa.clamp(min=UNIFORM_KAPPA)
+    cos = (1.0 + torch.log1p(xi1 * torch.expm1(-2.0 * k)) / k).clamp(-1.0, 1.0)
+    uniform = kappa < UNIFORM_KAPPA
+    cos = torch.where(uniform, 1.0 - 2.0 * xi1, cos)
+    sin = torch.sqrt((1.0 - cos * cos).clamp(min=0.0))
+    phi = 2.0 * math.pi * xi2
+    s, t = _frame(mu)
+    local_z = torch.where(uniform[:, None], torch.tensor([0.0, 0.0, 1.0], dtype=mu.dtype, device=mu.device), mu)
+    if uniform.any():
+        s = torch.where(uniform[:, None], torch.tensor([1.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device), s)
+        t = torch.where(uniform[:, None], torch.tensor([0.0, 1.0, 0.0], dtype=mu.dtype, device=mu.device), t)
+    return (sin * torch.cos(phi))[:, None] * s + (sin * torch.sin(phi))[:, None] * t + cos[:, None] * local_z
+
+
+def sample_mixture(weights, mu, kappa, xi_lobe, xi1, xi2):
+    """Sample the mixture: returns (wo (B, 3), the mixture's pdf at wo (B,), the chosen lobe (B,))."""
+    cdf = torch.cumsum(weights, dim=-1)
+    x = xi_lobe[:, None] * cdf[:, -1:]
+    k = torch.searchsorted(cdf.contiguous(), x.contiguous(), right=True)[:, 0].clamp_(max=weights.shape[1] - 1)
+    mu_k = torch.gather(mu, 1, k[:, None, None].expand(-1, 1, 3))[:, 0]
+    kappa_k = torch.gather(kappa, 1, k[:, None])[:, 0]
+    wo = sample_lobe(mu_k, kappa_k, xi1, xi2)
+    return wo, torch.exp(mixture_log_pdf(wo, weights, mu, kappa)), k
+
+
+def product(mu_a, kappa_a, mu_b, kappa_b):
+    """Closed-form product of lobes: (μ', κ', log s) with vMF_a·vMF_b = s·vMF(μ', κ') (module docstring).
+    Broadcasts over leading axes; directions on the last axis."""
+    m = kappa_a[..., None] * mu_a + kappa_b[..., None] * mu_b
+    kappa = torch.linalg.vector_norm(m, dim=-1)
+    near_antipodal = kappa < PRODUCT_UNIFORM_KAPPA
+    mu = torch.where(near_antipodal[..., None], mu_a, m / kappa.clamp(min=1e-30)[..., None])
+    kappa = torch.where(near_antipodal, torch.zeros_like(kappa), kappa)
+    log_c = lambda k: log_normalisation(k, PRODUCT_UNIFORM_KAPPA)  # noqa: E731
+    exponent = (torch.clamp(kappa_a * ((mu * mu_a).sum(-1) - 1.0), max=0.0)
+                + torch.clamp(kappa_b * ((mu * mu_b).sum(-1) - 1.0), max=0.0))
+    return mu, kappa, log_c(kappa_a) + log_c(kappa_b) - log_c(kappa) + exponent

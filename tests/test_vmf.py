@@ -1,0 +1,130 @@
+"""vMF lobes and mixtures (methods/blocks/vmf.py): normalised at every κ, sampler against pdf (χ²),
+the product identity and its near-antipodal shortcut, the uniform limit."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from contract import mixture_chi2
+from methods.blocks import vmf
+
+KAPPAS = [1e-6, 1e-4, 1e-3, 0.1, 1.0, 10.0, 1e3, 1e5]
+
+
+def _unit(n, gen, dtype=torch.float64):
+    x = torch.randn(n, 3, generator=gen, dtype=dtype)
+    return x / torch.linalg.vector_norm(x, dim=1, keepdim=True)
+
+
+@pytest.mark.parametrize("kappa", KAPPAS)
+def test_lobe_integrates_to_one_and_its_log_form_is_finite(kappa):
+    # ∫ vMF dω = 2π ∫ pdf(t) dt over t = cos θ to μ; the mass sits within 1/κ of t = 1, so integrate in
+    # s = 1 - t on a geometric grid (the piece below s = 1e-14 holds at most 2π·C(κ)·1e-14 < 1e-9)
+    s = torch.cat([torch.zeros(1, dtype=torch.float64), torch.logspace(-14, math.log10(2.0), 400_001, dtype=torch.float64)])
+    t = 1.0 - s
+    wo = torch.stack([torch.sqrt((1 - t * t).clamp(min=0)), torch.zeros_like(t), t], dim=1)
+    mu = torch.tensor([[[0.0, 0.0, 1.0]]], dtype=torch.float64).expand(len(t), 1, 3)
+    log_pdf = vmf.lobe_log_pdf(wo, mu, torch.full((len(t), 1), kappa, dtype=torch.float64))[:, 0]
+    assert torch.isfinite(log_pdf).all()
+    integral = 2 * math.pi * torch.trapezoid(torch.exp(log_pdf), s)
+    assert abs(float(integral) - 1) < 1e-3, integral
+    # float32 too: the log form stays finite (no 0/0 at tiny κ, no overflow at large κ)
+    log32 = vmf.lobe_log_pdf(wo.float(), mu.float(), torch.full((len(t), 1), kappa))
+    assert torch.isfinite(log32).all()
+
+
+def _mixture(k, kappa_range, gen):
+    w = torch.rand(1, k, generator=gen, dtype=torch.float64) + 0.1
+    mu = _unit(k, gen)[None]
+    kappa = torch.exp(torch.empty(1, k, dtype=torch.float64).uniform_(*map(math.log, kappa_range), generator=gen))
+    return w / w.sum(), mu, kappa
+
+
+def _check_sampler(w, mu, kappa, n=1_000_000, seed=3):
+    gen = torch.Generator().manual_seed(seed)
+    B = lambda a: a.expand(n, *a.shape[1:])  # noqa: E731
+    xi = torch.rand(3, n, generator=gen, dtype=torch.float64)
+    wo, pdf, _ = vmf.sample_mixture(B(w), B(mu), B(kappa), xi[0], xi[1], xi[2])
+    # the returned pdf is the mixture's, recomputed independently in NumPy
+    cos = np.einsum("nd,kd->nk", wo.numpy(), mu[0].numpy())
+    k = kappa[0].numpy()
+    c = np.where(k < 1e-5, 1 / (4 * np.pi), k / (2 * np.pi * -np.expm1(-2 * np.maximum(k, 1e-5))))
+    q = (w[0].numpy() * c * np.where(k < 1e-5, 1.0, np.exp(np.minimum(k * (cos - 1), 0)))).sum(axis=1)
+    assert np.allclose(pdf.numpy(), q, rtol=1e-9)
+    u = _unit(n, gen)
+    q_u = torch.exp(vmf.mixture_log_pdf(u, B(w), B(mu), B(kappa)))
+    stat, dof, p = mixture_chi2(wo.numpy(), pdf.numpy(), u.numpy(), q_u.numpy())
+    assert p > 1e-3, (stat, dof, p)
+    assert np.allclose(np.linalg.norm(wo.numpy(), axis=1), 1, atol=1e-9)
+
+
+@pytest.mark.parametrize("kappa", [1e-6, 0.5, 10.0, 200.0, 1e4])
+def test_single_lobe_sampler_matches_its_pdf(kappa):
+    gen = torch.Generator().manual_seed(int(kappa * 7) % 1000)
+    _check_sampler(torch.ones(1, 1, dtype=torch.float64), _unit(1, gen)[None],
+                   torch.full((1, 1), kappa, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_random_mixture_sampler_matches_its_pdf(seed):
+    gen = torch.Generator().manual_seed(seed)
+    _check_sampler(*_mixture(8, (0.05, 500.0), gen), seed=seed)
+
+
+def test_uniform_limit():
+    gen = torch.Generator().manual_seed(5)
+    n = 200_000
+    xi = torch.rand(2, n, generator=gen, dtype=torch.float64)
+    wo = vmf.sample_lobe(_unit(1, gen).expand(n, 3), torch.full((n,), 1e-6, dtype=torch.float64), xi[0], xi[1])
+    assert abs(float(wo[:, 2].mean())) < 0.01 and abs(float((wo[:, 2] ** 2).mean()) - 1 / 3) < 0.01
+    assert torch.allclose(vmf.log_normalisation(torch.tensor([1e-6, 1e-5 * 0.999], dtype=torch.float64)),
+                          torch.full((2,), -math.log(4 * math.pi), dtype=torch.float64))
+
+
+def test_product_identity_holds_pointwise():
+    gen = torch.Generator().manual_seed(11)
+    n = 2000
+    mu_a, mu_b = _unit(n, gen), _unit(n, gen)
+    ka = torch.exp(torch.empty(n, dtype=torch.float64).uniform_(math.log(1e-2), math.log(1e3), generator=gen))
+    kb = torch.exp(torch.empty(n, dtype=torch.float64).uniform_(math.log(1e-2), math.log(1e3), generator=gen))
+    mu, kappa, log_s = vmf.product(mu_a, ka, mu_b, kb)
+    wo = _unit(n, gen)
+    lhs = vmf.lobe_log_pdf(wo, mu_a[:, None], ka[:, None])[:, 0] + vmf.lobe_log_pdf(wo, mu_b[:, None], kb[:, None])[:, 0]
+    rhs = log_s + vmf.lobe_log_pdf(wo, mu[:, None], kappa[:, None])[:, 0]
+    ok = (lhs > math.log(1e-30)) & (kappa >= 1e-3)
+    assert ok.sum() > n // 2
+    assert torch.all(torch.abs(torch.expm1(rhs[ok] - lhs[ok])) < 1e-5)
+
+
+def test_near_antipodal_product_takes_the_uniform_shortcut():
+    gen = torch.Generator().manual_seed(12)
+    n = 500
+    mu_a = _unit(n, gen)
+    ka = torch.exp(torch.empty(n, dtype=torch.float64).uniform_(math.log(0.05), math.log(50.0), generator=gen))
+    jitter = 1e-4 / ka
+    mu_b = -mu_a + jitter[:, None] * _unit(n, gen)
+    mu_b = mu_b / torch.linalg.vector_norm(mu_b, dim=1, keepdim=True)
+    mu, kappa, log_s = vmf.product(mu_a, ka, mu_b, ka)
+    near = torch.linalg.vector_norm(ka[:, None] * (mu_a + mu_b), dim=1) < 1e-3
+    assert near.sum() > n // 2
+    assert torch.all(kappa[near] == 0) and torch.all(mu[near] == mu_a[near])
+    wo = _unit(n, gen)
+    lhs = (vmf.lobe_log_pdf(wo, mu_a[:, None], ka[:, None])[:, 0] + vmf.lobe_log_pdf(wo, mu_b[:, None], ka[:, None])[:, 0])
+    rhs = log_s + vmf.lobe_log_pdf(wo, mu[:, None], kappa[:, None])[:, 0]
+    assert torch.all(torch.abs(torch.expm1(rhs[near] - lhs[near])) < 3e-3)
+
+
+def test_cosine_product_mixture_sampler_matches_its_pdf():
+    """NPM's cosine-aware mixture: every lobe times vMF(n, 2.18853), reweighted by s, is a normalised
+    mixture whose sampler matches its pdf."""
+    gen = torch.Generator().manual_seed(21)
+    w, mu, kappa = _mixture(8, (0.1, 100.0), gen)
+    n_vec = torch.tensor([[0.2, -0.3, 0.93]], dtype=torch.float64)
+    n_vec = n_vec / torch.linalg.vector_norm(n_vec)
+    mu_p, kappa_p, log_s = vmf.product(mu, kappa, n_vec[:, None, :].expand_as(mu), torch.full_like(kappa, 2.18853))
+    lam = w * torch.exp(log_s)
+    w_p = lam / lam.sum(dim=-1, keepdim=True).clamp(min=1e-5)
+    _check_sampler(w_p, mu_p, kappa_p, seed=4)
