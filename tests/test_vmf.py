@@ -128,3 +128,17 @@ def test_cosine_product_mixture_sampler_matches_its_pdf():
     lam = w * torch.exp(log_s)
     w_p = lam / lam.sum(dim=-1, keepdim=True).clamp(min=1e-5)
     _check_sampler(w_p, mu_p, kappa_p, seed=4)
+
+
+def test_raw_outputs_map_to_npm_parameters_with_a_straight_through_clamp():
+    w, mu, kappa = vmf.mixture_from_raw(torch.zeros(2, 32, dtype=torch.float64))
+    assert w.shape == (2, 8) and torch.allclose(w, torch.full_like(w, 1 / 8))
+    assert torch.allclose(kappa, torch.ones_like(kappa))
+    assert torch.allclose(mu, torch.tensor([-1.0, 0.0, 0.0], dtype=torch.float64).expand_as(mu), atol=1e-12)
+    raw = torch.zeros(1, 32, dtype=torch.float64)
+    raw[0, 1] = 20.0                      # lobe 0's κ logit, above the clamp
+    raw.requires_grad_(True)
+    _, _, kappa = vmf.mixture_from_raw(raw)
+    assert float(kappa[0, 0]) == pytest.approx(math.exp(15.0))   # the value is clamped ...
+    kappa[0, 0].backward()
+    assert float(raw.grad[0, 1]) == pytest.approx(math.exp(15.0))  # ... the gradient is not zeroed

@@ -98,3 +98,25 @@ def product(mu_a, kappa_a, mu_b, kappa_b):
     exponent = (torch.clamp(kappa_a * ((mu * mu_a).sum(-1) - 1.0), max=0.0)
                 + torch.clamp(kappa_b * ((mu * mu_b).sum(-1) - 1.0), max=0.0))
     return mu, kappa, log_c(kappa_a) + log_c(kappa_b) - log_c(kappa) + exponent
+
+
+def _clamped_exp(r: torch.Tensor, lo: float = -10.0, hi: float = 15.0) -> torch.Tensor:
+    """exp(clamp(r, lo, hi)) whose gradient is exp(clamp(r)) for *every* r (a straight-through clamp,
+    as NPM's code differentiates it): a plain clamp would zero the gradient outside [lo, hi] and
+    leave a saturated output stuck there."""
+    return torch.exp(r + (torch.clamp(r, lo, hi) - r).detach())
+
+
+def mixture_from_raw(raw: torch.Tensor):
+    """NPM's output parameterisation: (B, 4K) raw network outputs, 4 per lobe (r0, r1, r2, r3) ->
+    (weights (B, K), μ (B, K, 3), κ (B, K)): λ = exp(clamp(r0)), w = λ/Σλ; κ = exp(clamp(r1)) in
+    [4.5e-5, 3.3e6]; θ = π·σ(r2), φ = 2π·σ(r3), μ in world axes. All-zero outputs (the EMA's start)
+    give equal weights, κ = 1 and μ = (−1, 0, 0)."""
+    r = raw.reshape(raw.shape[0], -1, 4)
+    lam = _clamped_exp(r[..., 0])
+    kappa = _clamped_exp(r[..., 1])
+    theta = math.pi * torch.sigmoid(r[..., 2])
+    phi = 2.0 * math.pi * torch.sigmoid(r[..., 3])
+    sin_t = torch.sin(theta)
+    mu = torch.stack([sin_t * torch.cos(phi), sin_t * torch.sin(phi), torch.cos(theta)], dim=-1)
+    return lam / lam.sum(dim=-1, keepdim=True), mu, kappa
