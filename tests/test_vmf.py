@@ -139,6 +139,6 @@ def test_raw_outputs_map_to_npm_parameters_with_a_straight_through_clamp():
     raw[0, 1] = 20.0                      # lobe 0's κ logit, above the clamp
     raw.requires_grad_(True)
     _, _, kappa = vmf.mixture_from_raw(raw)
-    assert float(kappa[0, 0]) == pytest.approx(math.exp(15.0))   # the value is clamped ...
+    assert float(kappa[0, 0].detach()) == pytest.approx(math.exp(15.0))   # the value is clamped ...
     kappa[0, 0].backward()
     assert float(raw.grad[0, 1]) == pytest.approx(math.exp(15.0))  # ... the gradient is not zeroed
