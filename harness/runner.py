@@ -326,6 +326,8 @@ def _account_pass(cell: _CellTally, res, learned, training: bool, seconds: float
         cell.training_passes += 1
         cell.train_spp += res.spp
         cell.times["training_phase"] += seconds
+        if learned.rejected:  # records the tracer kept but the method could not use: lost training data too
+            cell.dropped["rejected_by_method"] = cell.dropped.get("rejected_by_method", 0) + int(learned.rejected)
     image = res.image.astype(np.float64) * res.spp
     cell.total = image if cell.total is None else cell.total + image
     _add_to_group(cell.groups, learned.image_group if training else "render", image, res.spp, res.moments)

@@ -201,3 +201,14 @@ class SlowGuide(LobeGuide):
         import time
         time.sleep(self.config.seconds_per_train_spp * records.spp)
         return UpdateResult()
+
+
+class RejectingGuide(LearnedLobeGuide):
+    """Learns like LearnedLobeGuide but reports every 10th record as unusable (``UpdateResult.rejected``),
+    as a method does with records it cannot train on."""
+    name = "test-rejecting"
+
+    def update(self, records):
+        learned = super().update(records)
+        learned.rejected = int(records.size) // 10
+        return learned

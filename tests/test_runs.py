@@ -187,3 +187,16 @@ def test_lost_samples_reach_the_table_and_the_ranking(tmp_path):
     assert f"cornell-box/poisoned: {lost} non-finite samples zeroed by the tracer" in table
     assert f"{lost} non-finite samples" in open(paths["ranking"]).read()
     assert "‡" in open(paths["table_tex"]).read() or "ddagger" in open(paths["table_tex"]).read()
+
+
+def test_records_a_method_rejects_reach_the_table(tmp_path):
+    from harness import report
+    exp = _exp(tmp_path, BASE.replace("methods: [pt]", "methods: [pt, {method: 'guides:RejectingGuide', label: picky}]")
+               .replace("budget: {spp: 16}", "budget: {spp: 16}\ntraining_fraction: 0.5"))
+    out = runner.run_experiment(exp, str(tmp_path / "res"), quiet=True)
+    import pandas as pd
+    runs = pd.read_csv(f"{out}/runs.csv")
+    dropped = json.loads(runs[runs.method == "picky"].records_dropped.iloc[0])
+    assert dropped.get("rejected_by_method", 0) > 0
+    table = open(report.write_report(out)["table_md"]).read()
+    assert "rejected_by_method:" in table
