@@ -20,6 +20,7 @@ import numpy as np
 from methods.base import Query, Records
 
 INV_4PI = 1.0 / (4.0 * np.pi)
+SIGNIFICANCE = 1e-5   # of the mixture χ² (see mixture_chi2 for why this low)
 
 
 def _unit(*v):
@@ -153,7 +154,11 @@ def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 
     where q is tiny. Returns (statistic, bins, p-value); the statistic is Σ z² over equal-area bins of
     the z-up square, compared with χ²(bins). Bins must be small against the lobes tested: a sampler
     whose κ is 5 % off on a κ = 200 vMF lobe gives p = 0.017 with 16 x 8 bins and p = 7e-27 with the
-    default 64 x 32 (1M samples; a correct one: p = 0.57 and 0.61)."""
+    default 64 x 32 (1M samples; a correct one: p = 0.57 and 0.61).
+
+    The statistic runs slightly high, because each bin's variance is estimated from the samples that
+    also give its mean (Neyman's χ², about 250 samples per bin): over the registry's exact fits the
+    p-values ranged 0.003-0.47. Hence :data:`SIGNIFICANCE` = 1e-5, far above what real errors give."""
     from scipy import stats
     k = bins_u * bins_v
 
@@ -182,7 +187,7 @@ def pdf_integral(pdf_guide, pdf_at_uniform) -> float:
     return float(np.mean(q / (0.5 * INV_4PI + 0.5 * q)))
 
 
-def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significance: float = 1e-3) -> list[str]:
+def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significance: float = SIGNIFICANCE) -> list[str]:
     """Everything wrong with the guide's sampler and pdf at the fit's query point: the χ² of samples
     against their pdf (:func:`mixture_chi2`), ∫pdf = 1 within 1 %, pdf(sample) equal to the
     returned pdf, no zero or non-finite pdf or sample, pdf > 0 where the target has its mass

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from contract import mixture_chi2
+from contract import SIGNIFICANCE, mixture_chi2
 from methods.blocks import vmf
 
 KAPPAS = [1e-6, 1e-4, 1e-3, 0.1, 1.0, 10.0, 1e3, 1e5]
@@ -57,7 +57,7 @@ def _check_sampler(w, mu, kappa, n=1_000_000, seed=3):
     u = _unit(n, gen)
     q_u = torch.exp(vmf.mixture_log_pdf(u, B(w), B(mu), B(kappa)))
     stat, dof, p = mixture_chi2(wo.numpy(), pdf.numpy(), u.numpy(), q_u.numpy())
-    assert p > 1e-3, (stat, dof, p)
+    assert p > SIGNIFICANCE, (stat, dof, p)
     assert np.allclose(np.linalg.norm(wo.numpy(), axis=1), 1, atol=1e-9)
 
 
