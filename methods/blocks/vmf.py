@@ -67,12 +67,10 @@ def sample_lobe(mu: torch.Tensor, kappa: torch.Tensor, xi1: torch.Tensor, xi2: t
     cos = torch.where(uniform, 1.0 - 2.0 * xi1, cos)
     sin = torch.sqrt((1.0 - cos * cos).clamp(min=0.0))
     phi = 2.0 * math.pi * xi2
-    s, t = _frame(mu)
-    local_z = torch.where(uniform[:, None], torch.tensor([0.0, 0.0, 1.0], dtype=mu.dtype, device=mu.device), mu)
-    if uniform.any():
-        s = torch.where(uniform[:, None], torch.tensor([1.0, 0.0, 0.0], dtype=mu.dtype, device=mu.device), s)
-        t = torch.where(uniform[:, None], torch.tensor([0.0, 1.0, 0.0], dtype=mu.dtype, device=mu.device), t)
-    return (sin * torch.cos(phi))[:, None] * s + (sin * torch.sin(phi))[:, None] * t + cos[:, None] * local_z
+    # uniform lanes sample around +z (any axis would do), whatever their μ
+    axis = torch.where(uniform[:, None], torch.tensor([0.0, 0.0, 1.0], dtype=mu.dtype, device=mu.device), mu)
+    s, t = _frame(axis)
+    return (sin * torch.cos(phi))[:, None] * s + (sin * torch.sin(phi))[:, None] * t + cos[:, None] * axis
 
 
 def sample_mixture(weights, mu, kappa, xi_lobe, xi1, xi2):
