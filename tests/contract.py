@@ -36,7 +36,8 @@ def _cone(d, axis, cos_max, value):
 # scales: :func:`_normalised` gives each a mean of 1 over the sphere (peaks of order 10 to 100).
 # DF's loss weights grow with the radiance (F/p), and at the raw scale (a peak of 1000) its softmax
 # saturated (measured with the records at a single point): DF-L left 1.6 % of the small light's mass
-# at pdf 0, DF-L without cache 40 % of two-lights'. DF without cache saturates even at mean 1 (KNOWN_FAILURES in test_contract.py).
+# at pdf 0, DF-L without cache 40 % of two-lights'. DF without cache saturates even at mean 1
+# (KNOWN_FAILURES in test_contract.py).
 _SHAPES = {
     "small-bright-light": lambda d: _cone(d, _unit(0.3, 0.5, 0.8), 0.995, 1000.0) + 0.05,
     "two-lights": lambda d: _cone(d, _unit(-0.6, 0.2, 0.7), 0.99, 300.0) + _cone(d, _unit(0.5, -0.7, -0.2), 0.98, 80.0)
