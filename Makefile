@@ -30,7 +30,7 @@ reproduce: $(STAMP)
 	@echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)"
 
 thresholds: $(STAMP)
-	$(PY) -m harness thresholds configs/ci.yaml
+	$(PY) -m harness thresholds configs/ci.yaml $(if $(METHODS),--methods $(METHODS))
 
 bench: $(STAMP)
 	$(PY) -m harness bench tracer --scene cornell-box --width 320 --height 180 --spp 64

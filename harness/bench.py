@@ -167,26 +167,29 @@ def bench_method(args) -> int:
     return 0
 
 
-def bench_df(args) -> int:
-    """DF's cost in the shape of the DF supplement's Tables 2-4, on one scene (default door).
+def bench_neural(args) -> int:
+    """A neural guide's cost in the shape of the DF supplement's Tables 2-4, on one scene (default door).
 
-    Table 2: ms per operation at batch sizes 2^14..2^18 (method inference, a method training step,
-    cache inference, a cache training step; ``methods.df_core.time_ops``). Table 3: the run-time
-    breakdown of ``train_passes`` training passes (raytrace = pass time minus guide inference;
-    method inference; method training; cache inference; cache training). Table 4: bytes of the
-    tracer's wavefront state (its memory estimate), the method and the cache, in the training phase
-    and in the guiding-only phase. Finally the guiding-only pass time relative to PT, interleaved."""
+    Table 2: ms per operation of the method's networks at batch sizes 2^14..2^18 (its ``time_ops``:
+    DF's θ/φ networks and radiance cache, NPM's mixture network). Table 3: the run-time breakdown of
+    ``train_passes`` training passes (raytrace = pass time minus guide inference; method inference;
+    method training; cache inference; cache training). Table 4: bytes of the tracer's wavefront state
+    (its memory estimate), the method and the cache, in the training phase and in the guiding-only
+    phase. Finally the guiding-only pass time of the method, of every ``--compare`` method (trained the
+    same way) and of PT, interleaved round by round; ratios are each round's time over PT's."""
     import torch
 
     import methods
     from harness import backend, scenes
+    from harness.backend import UserError
     from harness.tracer import BYTES_PER_PATH, Tracer, TracerConfig
-    from methods import df_core
+    from methods.blocks.torch_guide import TorchGuide
     prov = backend.provenance()
-    mode = methods.create(args.method).config.interpolation
-    table2 = df_core.time_ops(batch_sizes=[2 ** k for k in range(14, 19)], repeats=args.repeats, mode=mode)
-    scene, desc = scenes.load(args.scene)
     guide = methods.create(args.method)
+    if not isinstance(guide, TorchGuide):
+        raise UserError(f"bench neural: '{args.method}' is not a neural (PyTorch) guide")
+    table2 = guide.time_ops([2 ** k for k in range(14, 19)], args.repeats)
+    scene, desc = scenes.load(args.scene)
     tracer = Tracer(scene, TracerConfig(), guide)
     w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
     tracer.render_pass(args.spp, 0, collect=True)             # compile the training kernels (not timed)
@@ -214,35 +217,45 @@ def bench_df(args) -> int:
               "guiding": {"tracer": lanes * BYTES_PER_PATH["wavefront"],
                           "method": memory_guiding["method_inference"] + memory_guiding["method_training"],
                           "cache": memory_guiding["cache"]}}
-    pt = Tracer(scene, TracerConfig())
-    pt.render_pass(args.spp, 1)
-    tracer.render_pass(args.spp, 1)
-    ratios, t_df, t_pt = [], [], []
+    sides = {args.method: tracer}
+    for other in args.compare:
+        t_other = Tracer(scene, TracerConfig(), methods.create(other))
+        if t_other.guide.needs_training:
+            for i in range(args.train_passes):
+                learn_from_pass(t_other.guide, t_other.render_pass(args.spp, 100 + i, collect=True))
+            t_other.guide.end_training()
+        sides[other] = t_other
+    sides["pt"] = Tracer(scene, TracerConfig())
+    for tr in sides.values():
+        tr.render_pass(args.spp, 1)                           # compile the render kernels (not timed)
+    times = {name: [] for name in sides}
+    ratios = {name: [] for name in sides if name != "pt"}
+    names = list(sides)
     for r in range(args.rounds):
-        order = [(tracer, t_df), (pt, t_pt)] if r % 2 == 0 else [(pt, t_pt), (tracer, t_df)]
-        for tr, out in order:
-            out.append(tr.render_pass(args.spp, 200 + r).stats["seconds"])
-        ratios.append(t_df[-1] / t_pt[-1])
+        for name in (names if r % 2 == 0 else names[::-1]):
+            times[name].append(sides[name].render_pass(args.spp, 200 + r).stats["seconds"])
+        for name in ratios:
+            ratios[name].append(times[name][-1] / times["pt"][-1])
+    cost = {name: statistics.median(v) for name, v in ratios.items()}
     result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
               "train_passes": args.train_passes, "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
-              "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
-              "guiding_pass_seconds_median": statistics.median(t_df), "pt_pass_seconds_median": statistics.median(t_pt),
-              "guiding_cost_vs_pt_median": statistics.median(ratios), "stats": frozen}
+              "device": prov.get("device"), "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
+              "guiding_pass_seconds_median": {name: statistics.median(v) for name, v in times.items()},
+              "guiding_cost_vs_pt_median": cost, "stats": frozen}
     print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}")
-    print("Table 2 (ms per call): | batch | method inference | guide sample+pdf | method fwd | method bwd | "
-          "method train step | cache inference | cache fwd | cache bwd | cache train step | µs/query (inference) |")
-    for r in table2:
-        print(f"| {r['batch']} | {r['df_infer_ms']:.2f} | {r['df_guide_ms']:.2f} | {r['df_forward_ms']:.2f} | "
-              f"{r['df_backward_ms']:.2f} | {r['df_train_ms']:.2f} | {r['nrc_infer_ms']:.2f} | {r['nrc_forward_ms']:.2f} | "
-              f"{r['nrc_backward_ms']:.2f} | {r['nrc_train_ms']:.2f} | {r['df_infer_us_per_query']:.2f} |")
+    cols = [k for k in table2[0] if k != "batch"]
+    print("Table 2 (ms per call; us per query where named): | batch | " + " | ".join(cols) + " |")
+    for row in table2:
+        print(f"| {row['batch']} | " + " | ".join(f"{row[k]:.2f}" for k in cols) + " |")
     total = sum(parts.values())
     print(f"Table 3 ({args.train_passes} training passes of {args.spp} spp, s and share): "
           + ", ".join(f"{k} {v:.2f} ({100 * v / total:.0f}%)" for k, v in parts.items()))
     mb = lambda b: f"{b / 2 ** 20:.1f} MB"  # noqa: E731
     print("Table 4: " + "; ".join(f"{phase}: " + ", ".join(f"{k} {mb(v)}" for k, v in m.items())
                                   for phase, m in memory.items()))
-    print(f"guiding-only pass: {result['guiding_pass_seconds_median']:.3f} s vs PT {result['pt_pass_seconds_median']:.3f} s "
-          f"= {result['guiding_cost_vs_pt_median']:.2f}x (median of {args.rounds} interleaved rounds)")
+    seconds = result["guiding_pass_seconds_median"]
+    print(f"guiding-only pass ({args.spp} spp, median of {args.rounds} interleaved rounds): PT {seconds['pt']:.3f} s; "
+          + "; ".join(f"{name} {seconds[name]:.3f} s = {cost[name]:.2f}x PT" for name in cost))
     if args.json:
         print(json.dumps(result))
     return 0

@@ -68,8 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--train-passes", type=_positive("--train-passes"), default=7)
     bm.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per training pass")
     bm.add_argument("--json", action="store_true")
-    bd = bsub.add_parser("df", help="DF cost tables: per-op ms (Table 2), run-time split (3), memory (4), vs PT")
-    bd.add_argument("method", nargs="?", default="df-l", help="df-l, df-n or df-l-nc")
+    bd = bsub.add_parser("neural", aliases=["df"], help="a neural guide's cost tables: per-op ms (Table 2), "
+                         "run-time split (3), memory (4), guiding-only cost vs PT")
+    bd.add_argument("method", nargs="?", default="df-l", help="df-l, df-n, df-l-nc, npm")
+    bd.add_argument("--compare", nargs="*", default=[], metavar="METHOD",
+                    help="other methods whose guiding-only passes are timed in the same rounds (e.g. df-l)")
     bd.add_argument("--scene", default="door")
     bd.add_argument("--train-passes", type=_positive("--train-passes"), default=8)
     bd.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per pass")
@@ -102,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("config")
     th.add_argument("--seeds", type=_positive("--seeds"), default=6)
     th.add_argument("--out", default=None, help="thresholds file (default: the config's 'thresholds' sibling)")
+    th.add_argument("--methods", nargs="+", default=None,
+                    help="re-derive only these methods' thresholds and keep the file's other entries")
     return p
 
 
@@ -117,9 +122,9 @@ def main(argv=None) -> int:
         if args.command == "bench" and args.bench == "scenes":
             from harness.bench import bench_scenes
             return bench_scenes(args)
-        if args.command == "bench" and args.bench == "df":
-            from harness.bench import bench_df
-            return bench_df(args)
+        if args.command == "bench" and args.bench in ("neural", "df"):
+            from harness.bench import bench_neural
+            return bench_neural(args)
         if args.command == "bench" and args.bench == "method":
             from harness.bench import bench_method
             return bench_method(args)
@@ -132,7 +137,7 @@ def main(argv=None) -> int:
             return _report(args.folder)
         if args.command == "thresholds":
             from harness import regress
-            path = regress.derive_thresholds(args.config, args.seeds, args.out)
+            path = regress.derive_thresholds(args.config, args.seeds, args.out, args.methods)
             print(f"thresholds: {path}")
             return 0
     except UserError as exc:

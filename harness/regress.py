@@ -27,15 +27,27 @@ def thresholds_path(config_path: str) -> str:
     return base + "-thresholds.yaml"
 
 
-def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None) -> str:
+def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None, only: list | None = None) -> str:
+    """Derive the thresholds file of ``config_path``. ``only``: re-derive just these methods (e.g. one
+    that landed) and keep every other entry of the existing file as it is."""
     import yaml
     exp = config.load(config_path)
+    path = out or thresholds_path(config_path)
+    kept = {}
+    if only:
+        labels = {m.label for m in exp.methods}
+        unknown = sorted(set(only) - labels)
+        if unknown:
+            raise UserError(f"--methods: {', '.join(unknown)} not in {config_path} (it has {', '.join(sorted(labels))})")
+        exp.methods = [m for m in exp.methods if m.label in only]
+        kept = load_thresholds(path) if os.path.isfile(path) else {}
+        kept = {scene: {m: v for m, v in cells.items() if m not in only} for scene, cells in kept.items()}
     exp.base_seed, exp.runs = 1000 + exp.base_seed, seeds  # seeds disjoint from the CI run's
     exp.name = exp.name + "-thresholds"
     folder = runner.run_experiment(exp, quiet=True)
     import pandas as pd
     runs = pd.read_csv(os.path.join(folder, "runs.csv"))  # this run's cells only, not stale ones in the folder
-    table = {}
+    table = kept
     for (scene, method), g in runs.groupby(["scene", "method"]):
         v = g["relmse"].to_numpy(dtype=float)
         mean, std = float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
@@ -43,7 +55,6 @@ def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None) 
             "threshold": float(max(mean + max(MARGIN_STD * std, MARGIN_REL * mean), MARGIN_MAX * v.max())),
             "mean": mean, "std": std,
             "seeds": len(v)}
-    path = out or thresholds_path(config_path)
     header = (f"# relMSE thresholds for {os.path.basename(config_path)}: max(mean + max({MARGIN_STD}*std, "
               f"{MARGIN_REL}*mean), {MARGIN_MAX}*max) over {seeds} seeds (base seed 1000+), regenerate with `make thresholds`\n")
     runner.write_atomic(path, header + yaml.safe_dump(table, sort_keys=True))

@@ -379,8 +379,15 @@ def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int
            "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(),
                                                                           image_weights(guide, cell.groups, spp))]),
            "effective": json.dumps(tracer.effective(), sort_keys=True),
-           "method_config": json.dumps(overrides, sort_keys=True)}
+           "method_config": json.dumps(overrides, sort_keys=True),
+           # the guide's own counters (steps, skipped steps, zeroed gradients, ...), so they reach the results
+           "guide_summary": json.dumps(guide.summary(), sort_keys=True, default=_json_number)}
     return row, cell.conv, final
+
+
+def _json_number(x):
+    """Counters a guide reports as NumPy or torch scalars."""
+    return x.item() if hasattr(x, "item") else str(x)
 
 
 def learn_from_pass(guide, res):

@@ -472,7 +472,8 @@ class Tracer:
         its alpha falls back to 1 (BSDF sampling) and a non-finite pdf to 0."""
         si, guided = v.si, v.guided
         query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
-                      roughness=bsdf_roughness(v.bsdf, si, guided) if self.product else None)
+                      roughness=bsdf_roughness(v.bsdf, si, guided) if self.product else None,
+                      flags=v.bsdf.flags() if self.guide.query_flags else None)
         wo_em = dr.zeros(mi.Vector3f) if light is None else si.to_world(light.wo_local)
         # A guide whose alpha is a constant lets the strategy be chosen before the call, so a host
         # guide evaluates its conditional once per lane: at its own sample or at the BSDF's.
@@ -581,7 +582,8 @@ class Tracer:
             return out
         take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
         q = Query(p=take(query.p), n=take(query.n), wi=take(query.wi),
-                  roughness=None if query.roughness is None else take(query.roughness))
+                  roughness=None if query.roughness is None else take(query.roughness),
+                  flags=None if query.flags is None else take(query.flags))
         g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m),
                               pick=None if pick is None else take(pick))
         for name in ("alpha", "wo", "pdf_wo", "pdf_bsdf", "pdf_nee"):

@@ -30,6 +30,8 @@ REGISTRY: dict[str, Entry] = {
                   "distribution factorization, nearest bins, with radiance cache"),
     "df-l-nc": Entry("methods.df:DistributionFactorization", {"radiance_cache": False},
                      "distribution factorization, linear bins, no radiance cache"),
+    "npm": Entry("methods.npm:NeuralParametricMixtures", {},
+                 "neural parametric mixtures: 8 network-predicted vMF lobes (Dong et al. 2023)"),
 }
 
 

@@ -56,6 +56,9 @@ class Query:
     # glossy ones exposing no roughness attribute. None where the tracer skips product inputs because
     # every surface is diffuse, i.e. where every lane would get 1.
     roughness: Any = None
+    # mi.UInt32, only for guides with ``query_flags``: the lane's BSDF flags (mi.BSDFFlags bits), e.g.
+    # for a guide that must know whether the BSDF also has a delta or a transmission lobe (NPM).
+    flags: Any = None
 
 
 @dataclass
@@ -261,6 +264,8 @@ class Guide:
     product_inputs: ClassVar[str] = "none"
     #: True: the runner asks the tracer for per-pixel sample moments of every pass (ImageGroup.moments).
     image_moments: ClassVar[bool] = False
+    #: True: queries carry the BSDF flags of every lane (Query.flags).
+    query_flags: ClassVar[bool] = False
 
     def __init__(self, config=None, **overrides):
         if config is None:

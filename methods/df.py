@@ -60,20 +60,13 @@ import numpy as np
 
 from methods.blocks.sphere import dir_to_square_theta_torch
 from methods.blocks.batches import batch_plan, nrc_batch_plan
-from methods.base import NEXT_VERTEX_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, UpdateResult
+from methods.base import NEXT_VERTEX_FIELDS, ConfigError, GuideConfig, GuideVertex, UpdateResult
+from methods.blocks.torch_guide import TorchGuide, tensor_bytes, training_bytes
 
 INTERPOLATIONS = ("linear", "nearest")
 POSITION_ENCODINGS = ("dense_grid",)
 SUBSETS = ("random", "prefix")
 
-
-def _torch():
-    try:
-        import torch
-    except ImportError:  # one clear line, raised at construction before any work
-        raise ConfigError("DF methods need PyTorch: run `make setup` or `pip install torch==2.13.0` "
-                          "(the CPU wheel)") from None
-    return torch
 
 
 @dataclass(frozen=True)
@@ -148,24 +141,20 @@ def rewrite_targets(bsdf_cos, Li, next_Le, next_query, S_own, S_next, clamp_nega
     return (bsdf_cos * L_hat).mean(dim=1)
 
 
-class DistributionFactorization(Guide):
+class DistributionFactorization(TorchGuide):
     """DF-L by default; ``interpolation: nearest`` is DF-N, ``radiance_cache: false`` is DF-L w/o cache."""
     Config = DFConfig
     name = "df-l"
-    host = True
-    product_inputs = "optional"
     record_fields = frozenset({"p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "bounce", "sample_index", "roughness",
                                "albedo_diffuse", "albedo_specular", "Ls_nee"}) | NEXT_VERTEX_FIELDS
 
     def __init__(self, config=None, **overrides):
         super().__init__(config, **overrides)
-        self.torch = _torch()
         from methods import df_core
         self.core = df_core
         c = self.config
         self.generator = self.torch.Generator().manual_seed(c.seed)
         self.torch.manual_seed(c.seed)
-        self.device = self.torch.device("cpu")
         self.trainer = df_core.DFTrainer(
             mode=c.interpolation, lr=c.lr, l2=c.l2, ema_decay=c.ema_decay, n_theta=c.n_theta, n_phi=c.n_phi,
             grid_levels=c.grid_levels, grid_features=c.grid_features, grid_base_resolution=c.grid_base_resolution,
@@ -173,9 +162,6 @@ class DistributionFactorization(Guide):
         self.nrc = (df_core.NRCTrainer(lr=c.nrc_lr, l2=c.l2, ema_decay=c.nrc_ema_decay)
                     if c.radiance_cache else None)
         self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it
-        # position box (centre, extent); the unit cube until prepare() sees the scene
-        self.box = (self.torch.full((3,), 0.5), self.torch.ones(3))
-        self.scale = 1.0
         self.stats = {"passes": 0, "df_steps": 0, "nrc_steps": 0, "records": 0, "samples": 0,
                       "dropped_nonfinite": 0, "skipped_nonfinite_steps": 0, "skipped_passes": 0,
                       "nrc_negative_clamped": 0}
@@ -187,52 +173,16 @@ class DistributionFactorization(Guide):
     def fixed_bsdf_fraction(self):
         return float(self.config.bsdf_fraction)
 
+    def modules(self) -> list:
+        return [m for t in (self.trainer, self.nrc) if t is not None for m in (t.net, t.ema.module)]
+
     def prepare(self, scene, analysis=None) -> None:
-        import mitsuba as mi
-        box = scene.bbox()
-        lo, hi = np.array([float(c) for c in box.min]), np.array([float(c) for c in box.max])
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            print(f"warning: {self.name}: scene bounds are not finite; positions are mapped from the unit cube",
-                  file=sys.stderr)
-            lo, hi = np.zeros(3), np.ones(3)
-        # inflate by 0.5 % of the diagonal, then x -> 0.5 + (x - centre)/extent
-        pad = 0.005 * float(np.linalg.norm(hi - lo))
-        lo, hi = lo - pad, hi + pad
-        extent = np.maximum(hi - lo, 1e-6)
-        self.box = (self.torch.tensor((lo + hi) / 2, dtype=self.torch.float32),
-                    self.torch.tensor(extent, dtype=self.torch.float32))
-        film = scene.sensors()[0].film()
-        w, h = (int(v) for v in film.crop_size())
-        self.pixels = w * h
-        self.scale = self.pixels / float(self.config.reference_pixels)
-        if mi.variant().startswith("cuda") and self.torch.cuda.is_available():
-            # before any step: Module.to keeps the Parameter objects the EMA and optimizers hold
-            self.device = self.torch.device("cuda")
-            for trainer in (self.trainer, self.nrc):
-                if trainer is not None:
-                    trainer.net.to(self.device)
-                    trainer.ema.module.to(self.device)
-            self.box = tuple(x.to(self.device) for x in self.box)
+        super().prepare(scene, analysis)
         self.inference = self.trainer.ema.module
 
     # ---- inputs -----------------------------------------------------------------------------
-    def _position(self, p):
-        centre, extent = self.box
-        return 0.5 + (p - centre) / extent
-
     def _aux(self, n, roughness):
-        """Normal angles and the roughness feature 1 - exp(-r), r = sqrt of the tracer's roughness (1 on
-        diffuse lanes, sqrt(alpha) on glossy ones, 0 stays 0). No roughness at all means the tracer
-        skipped product inputs because every surface is diffuse, so every lane is r = 1."""
-        torch = self.torch
-        if roughness is None:
-            r = torch.ones_like(n[:, 0])
-        else:
-            r = torch.sqrt(torch.clamp(roughness, min=0.0))
-        return self.core.aux_features(n, r)
-
-    def _vec(self, x):
-        return self.torch.stack([x.x.torch(), x.y.torch(), x.z.torch()], dim=1).to(self.device)
+        return self.core.vertex_aux(n, roughness)
 
     # ---- guiding (host: one batched evaluation per bounce) -------------------------------------------------
     def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
@@ -261,11 +211,6 @@ class DistributionFactorization(Guide):
         """(pos, wi, aux) tensors of a Dr.Jit query."""
         return (self._position(self._vec(query.p)), self._vec(query.wi),
                 self._aux(self._vec(query.n), None if query.roughness is None else query.roughness.torch().to(self.device)))
-
-    @staticmethod
-    def _to_mi(x):
-        import mitsuba as mi
-        return mi.Float(x.float().contiguous().cpu().clone())  # own buffers: torch may reuse its own
 
     def sample(self, query, u2, active):
         import mitsuba as mi
@@ -327,27 +272,12 @@ class DistributionFactorization(Guide):
 
     def _select(self, records):
         """Tensors of the trainable records (vertices below max_train_depth, finite inputs, p > 0), or
-        None. Dr.Jit arrays cross to torch through DLPack (``.torch()``), so nothing is touched per
-        element in Python and CUDA records stay on the GPU."""
-        torch = self.torch
+        None."""
         if not records.size:
             return None
-
-        def tensor(name):
-            value = records.get(name)
-            if value is None:
-                return None
-            x = value.torch().to(self.device)
-            return x.T if x.ndim == 2 else x
-
-        r = {name: tensor(name) for name in self.record_fields}
-        keep = r["bounce"].long() < self.config.max_train_depth
-        finite = r["pdf"] > 0
-        for name in ("p", "wi", "wo", "Li", "pdf", "bsdf_cos"):
-            x = r[name]
-            finite &= torch.isfinite(x).all(dim=1) if x.ndim == 2 else torch.isfinite(x)
-        self.stats["dropped_nonfinite"] += int((keep & ~finite).sum())
-        keep &= finite
+        r = self.record_tensors(records, self.record_fields)
+        keep, dropped = self.usable_records(r, self.config.max_train_depth, ("p", "wi", "wo", "Li", "bsdf_cos"))
+        self.stats["dropped_nonfinite"] += dropped
         n = int(keep.sum())
         if n == 0:
             return None
@@ -436,24 +366,17 @@ class DistributionFactorization(Guide):
     def summary(self) -> dict:
         return dict(self.stats)
 
+    def time_ops(self, batch_sizes, repeats: int) -> list[dict]:
+        return self.core.time_ops(batch_sizes=batch_sizes, repeats=repeats, mode=self.config.interpolation)
+
     def memory(self) -> dict:
         """Bytes held by the guide (supplement Table 4): the EMA networks that guide, the training
         state of the method (raw weights, gradients, optimizer moments), and the cache (all of it)."""
-        def training_bytes(trainer, optimizers):
-            if trainer is None or trainer.net is None:
-                return 0
-            total = _tensor_bytes(trainer.net.parameters()) + _tensor_bytes(
-                prm.grad for prm in trainer.net.parameters() if prm.grad is not None)
-            for opt in optimizers:
-                total += _tensor_bytes(x for state in opt.state.values() for x in state.values()
-                                       if hasattr(x, "element_size"))
-            return total
         cache = 0
         if self.nrc is not None:
-            cache = _tensor_bytes(self.nrc.ema.module.parameters()) + training_bytes(self.nrc, [self.nrc.optimizer])
-        return {"method_inference": _tensor_bytes(self.trainer.ema.module.parameters()),
-                "method_training": training_bytes(self.trainer, self.trainer.optimizers), "cache": cache}
-
+            cache = tensor_bytes(self.nrc.ema.module.parameters()) + training_bytes(self.nrc.net, [self.nrc.optimizer])
+        return {"method_inference": tensor_bytes(self.trainer.ema.module.parameters()),
+                "method_training": training_bytes(self.trainer.net, self.trainer.optimizers), "cache": cache}
 
     # ---- export (a later step moves inference into the Dr.Jit kernel) ---------------------------------
     def export_weights(self) -> dict:
@@ -473,6 +396,3 @@ class DistributionFactorization(Guide):
         self.box = (torch.as_tensor(weights["box.centre"], device=self.device),
                     torch.as_tensor(weights["box.extent"], device=self.device))
 
-
-def _tensor_bytes(tensors) -> int:
-    return int(sum(t.numel() * t.element_size() for t in tensors))

@@ -38,7 +38,6 @@ Implementation notes (no behavioural difference for the inputs DF produces):
 from __future__ import annotations
 
 import math
-import time
 from typing import Iterable, Mapping
 
 import torch
@@ -46,9 +45,11 @@ import torch.nn as nn
 
 from methods.blocks.color import REC601_LUMA, luminance
 from methods.blocks.density1d import MODES, bin_densities, check_mode, pdf_1d, sample_1d  # noqa: F401
-from methods.blocks.encodings import DenseGrid, frequency_encoding, one_blob, spherical_harmonics_deg4, triangle_wave
+from methods.blocks.encodings import (DenseGrid, aux_features, frequency_encoding, vertex_aux, one_blob,  # noqa: F401
+                                     spherical_harmonics_deg4, triangle_wave)
 from methods.blocks.mlp import first_layer, matrices, mlp, ones, pad16
 from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch, square_to_dir_theta_torch
+from methods.blocks.torch_guide import milliseconds_per_call as ms
 from methods.blocks.training import EMA, MaskedAdam, Trainer  # noqa: F401
 
 TWO_PI = 2.0 * math.pi
@@ -298,28 +299,11 @@ def guide_vertex(net: DFNetwork, pos, wi, aux, xi_u, xi_v, guided, wo_bsdf, mode
 
 
 # ==== input helpers ==================================================================================
-def aux_features(normal: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
-    """(θ_n/π, φ_n/(2π) in [0, 1), 1 - exp(-r)) from a world shading normal (safe acos) and roughness r."""
-    theta = torch.acos(normal[:, 2].clamp(-1.0, 1.0)) * (1.0 / math.pi)
-    phi = torch.atan2(normal[:, 1], normal[:, 0]) * (1.0 / TWO_PI)
-    phi = torch.where(phi < 0, phi + 1.0, phi)
-    phi = torch.where(phi >= 1.0, torch.zeros_like(phi), phi)
-    return torch.stack([theta, phi, 1.0 - torch.exp(-roughness)], dim=1)
-
-
 # ==== benchmark ===========================================================================================
 def _random_inputs(b: int, generator: torch.Generator):
     wi = torch.randn(b, 3, generator=generator)
     wi = wi / wi.norm(dim=1, keepdim=True)
     return dict(pos=torch.rand(b, 3, generator=generator), wi=wi, aux=torch.rand(b, 3, generator=generator))
-
-
-def _timed(fn, repeats: int) -> float:
-    fn()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats * 1e3
 
 
 def time_ops(batch_sizes: Iterable[int] = (2 ** 14, 2 ** 15, 2 ** 16, 2 ** 17, 2 ** 18), repeats: int = 3,
@@ -361,14 +345,14 @@ def time_ops(batch_sizes: Iterable[int] = (2 ** 14, 2 ** 15, 2 ** 16, 2 ** 17, 2
                 prm.grad = None
             return nrc_loss(nrc.net(*nrc._args(nrc_in)), target)
 
-        row = dict(batch=b, df_infer_ms=_timed(df_infer, repeats), df_guide_ms=_timed(df_guide, repeats),
-                   df_forward_ms=_timed(df_forward, repeats),
-                   df_backward_ms=_timed(lambda: df_forward().backward(), repeats) - _timed(df_forward, repeats),
-                   nrc_forward_ms=_timed(nrc_forward, repeats),
-                   nrc_backward_ms=_timed(lambda: nrc_forward().backward(), repeats) - _timed(nrc_forward, repeats),
-                   df_train_ms=_timed(lambda: df.step(batch), repeats),
-                   nrc_infer_ms=_timed(lambda: nrc.query(nrc_in), repeats),
-                   nrc_train_ms=_timed(lambda: nrc.step(nrc_in, target), repeats))
+        row = dict(batch=b, df_infer_ms=ms(df_infer, repeats), df_guide_ms=ms(df_guide, repeats),
+                   df_forward_ms=ms(df_forward, repeats),
+                   df_backward_ms=ms(lambda: df_forward().backward(), repeats) - ms(df_forward, repeats),
+                   nrc_forward_ms=ms(nrc_forward, repeats),
+                   nrc_backward_ms=ms(lambda: nrc_forward().backward(), repeats) - ms(nrc_forward, repeats),
+                   df_train_ms=ms(lambda: df.step(batch), repeats),
+                   nrc_infer_ms=ms(lambda: nrc.query(nrc_in), repeats),
+                   nrc_train_ms=ms(lambda: nrc.step(nrc_in, target), repeats))
         row["df_infer_us_per_query"] = row["df_infer_ms"] * 1e3 / b
         row["df_guide_us_per_query"] = row["df_guide_ms"] * 1e3 / b
         rows.append(row)

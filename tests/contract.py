@@ -63,7 +63,8 @@ def query_point(scene) -> np.ndarray:
 
 def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, bad: str | None = None) -> Records:
     """``n`` records in a box of half-size ``spread`` around ``p0`` whose directions are uniform on the sphere and whose incident
-    radiance is ``target(wo)``: f·cos = 1, pdf = 1/(4 pi), the path ending at the next vertex (so
+    radiance is ``target(wo)``: f·cos = 1, pdf = 1/(4 pi), drawn at a guided vertex whose BSDF and guide
+    pdfs were both uniform (pdf_bsdf = pdf_guide = 1/(4 pi)), the path ending at the next vertex (so
     Li = next_Le, no smooth next vertex, no NEE sample). ``bad`` poisons a fifth of the records
     with NaN, Inf, a negative value, a zero pdf or 1e30 (in Li and the pdf) for robustness checks."""
     wo = rng.normal(size=(n, 3))
@@ -88,7 +89,7 @@ def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, ba
     return Records.from_fields(
         p=mi.Point3f(f3(p)), n=f3(up), wi=f3(up), wo=f3(wo), pdf=f1(pdf), bsdf_cos=c3(1.0), Li=c3(Li),
         bounce=mi.UInt32(np.zeros(n, np.uint32)), sample_index=mi.UInt32(rng.integers(0, pixels * spp, n).astype(np.uint32)),
-        beta=c3(1.0), pdf_bsdf=f1(INV_4PI), pdf_guide=f1(0.0), roughness=f1(1.0), albedo_diffuse=c3(0.5),
+        beta=c3(1.0), pdf_bsdf=f1(INV_4PI), pdf_guide=f1(INV_4PI), roughness=f1(1.0), albedo_diffuse=c3(0.5),
         albedo_specular=c3(0.0), Ls_nee=c3(0.0), next_query=mi.Bool(np.zeros(n, bool)), next_p=mi.Point3f(f3(p + wo)),
         next_n=f3(-wo), next_roughness=f1(1.0), next_albedo_diffuse=c3(0.5), next_albedo_specular=c3(0.0),
         next_Le=c3(Li), nee_wo=f3(up), nee_pdf=f1(0.0), nee_Li=c3(0.0), nee_bsdf_cos=c3(0.0), size=n, spp=spp,

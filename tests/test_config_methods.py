@@ -57,3 +57,35 @@ def test_ci_names_a_method_without_threshold():
                           "n_nan_pixels": 0, "n_inf_pixels": 0}])
     assert regress.check(runs, {"door": {"pt": {"threshold": 1.0}}}) == [
         "door/new-method: no threshold (run `make thresholds`)"]
+
+
+def test_thresholds_for_some_methods_keep_the_other_entries(tmp_path, monkeypatch):
+    """``thresholds --methods npm`` re-derives the named methods only (a method that landed) and keeps
+    every other entry of the file exactly; a method the config does not run is one clear error."""
+    import yaml
+
+    from harness import runner
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("name: tiny\nscenes: [furnace]\nmethods: [pt, ppg]\nbudget: {spp: 8}\nruns: 1\n")
+    old = {"furnace": {"pt": {"threshold": 9.0, "mean": 1.0, "std": 0.1, "seeds": 6},
+                       "ppg": {"threshold": 7.0, "mean": 2.0, "std": 0.2, "seeds": 6}},
+           "door": {"pt": {"threshold": 5.0, "mean": 3.0, "std": 0.3, "seeds": 6}}}
+    (tmp_path / "tiny-thresholds.yaml").write_text(yaml.safe_dump(old))
+    ran = {}
+
+    def fake_run(exp, quiet=False):
+        ran["methods"] = [m.label for m in exp.methods]
+        folder = tmp_path / "out"
+        folder.mkdir(exist_ok=True)
+        pd.DataFrame([{"scene": "furnace", "method": "ppg", "seed": s, "relmse": v}
+                      for s, v in enumerate([0.1, 0.2, 0.3])]).to_csv(folder / "runs.csv", index=False)
+        return str(folder)
+
+    monkeypatch.setattr(runner, "run_experiment", fake_run)
+    path = regress.derive_thresholds(str(cfg), seeds=3, only=["ppg"])
+    new = yaml.safe_load(open(path))
+    assert ran["methods"] == ["ppg"]
+    assert new["furnace"]["pt"] == old["furnace"]["pt"] and new["door"] == old["door"]
+    assert new["furnace"]["ppg"]["seeds"] == 3 and abs(new["furnace"]["ppg"]["mean"] - 0.2) < 1e-12
+    with pytest.raises(UserError, match="nis"):
+        regress.derive_thresholds(str(cfg), seeds=3, only=["nis"])

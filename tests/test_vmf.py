@@ -43,11 +43,14 @@ def _mixture(k, kappa_range, gen):
     return w / w.sum(), mu, kappa
 
 
-def _check_sampler(w, mu, kappa, n=1_000_000, seed=3):
+def _check_sampler(w, mu, kappa, n=1_000_000, seed=3, two_uniforms=False):
     gen = torch.Generator().manual_seed(seed)
     B = lambda a: a.expand(n, *a.shape[1:])  # noqa: E731
     xi = torch.rand(3, n, generator=gen, dtype=torch.float64)
-    wo, pdf, _ = vmf.sample_mixture(B(w), B(mu), B(kappa), xi[0], xi[1], xi[2])
+    if two_uniforms:   # the guide's path: the lobe choice and cos θ share one uniform
+        wo, pdf, _ = vmf.sample_mixture_2d(B(w), B(mu), B(kappa), xi[0], xi[1])
+    else:
+        wo, pdf, _ = vmf.sample_mixture(B(w), B(mu), B(kappa), xi[0], xi[1], xi[2])
     # the returned pdf is the mixture's, recomputed independently in NumPy
     cos = np.einsum("nd,kd->nk", wo.numpy(), mu[0].numpy())
     k = kappa[0].numpy()
@@ -72,6 +75,23 @@ def test_single_lobe_sampler_matches_its_pdf(kappa):
 def test_random_mixture_sampler_matches_its_pdf(seed):
     gen = torch.Generator().manual_seed(seed)
     _check_sampler(*_mixture(8, (0.05, 500.0), gen), seed=seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_two_uniform_mixture_sampler_matches_its_pdf(seed):
+    """One uniform picks the lobe and, rescaled inside the lobe's interval, draws cos θ; in float32
+    too, the precision the guide runs at (the float64 χ² would hide lost bits)."""
+    gen = torch.Generator().manual_seed(10 + seed)
+    w, mu, kappa = _mixture(8, (0.05, 500.0), gen)
+    w = w * torch.tensor([[30.0, 1, 1, 1, 1, 1, 1, 0.01]], dtype=torch.float64)   # a dominant and a tiny lobe
+    _check_sampler(w / w.sum(), mu, kappa, seed=seed, two_uniforms=True)
+    n = 400_000
+    xi = torch.rand(2, n, generator=gen)
+    B = lambda a: a.float().expand(n, *a.shape[1:])  # noqa: E731
+    wo, pdf, k = vmf.sample_mixture_2d(B(w / w.sum()), B(mu), B(kappa), xi[0], xi[1])
+    assert torch.isfinite(wo).all() and (pdf > 0).all()
+    share = torch.bincount(k, minlength=8).double() / n
+    assert torch.allclose(share, (w / w.sum())[0], atol=4e-3)
 
 
 def test_uniform_limit():
@@ -124,9 +144,19 @@ def test_cosine_product_mixture_sampler_matches_its_pdf():
     w, mu, kappa = _mixture(8, (0.1, 100.0), gen)
     n_vec = torch.tensor([[0.2, -0.3, 0.93]], dtype=torch.float64)
     n_vec = n_vec / torch.linalg.vector_norm(n_vec)
-    mu_p, kappa_p, log_s = vmf.product(mu, kappa, n_vec[:, None, :].expand_as(mu), torch.full_like(kappa, 2.18853))
+    wi = torch.tensor([[0.0, 0.6, -0.8]], dtype=torch.float64)      # below the surface: n' = -n
+    w_p, mu_p, kappa_p = vmf.cosine_product(w, mu, kappa, n_vec, wi)
+    # the weights are the code's λ_k·s_k / Σ (its 1e-5 floor does not bind here)
+    _, _, log_s = vmf.product(mu, kappa, -n_vec[:, None, :].expand_as(mu), torch.full_like(kappa, 2.18853))
     lam = w * torch.exp(log_s)
-    w_p = lam / lam.sum(dim=-1, keepdim=True).clamp(min=1e-5)
+    assert lam.sum() > 1e-5
+    assert torch.allclose(w_p, lam / lam.sum(dim=-1, keepdim=True), rtol=1e-10)
+    # it approximates q·max(0, n'·ω): most of its mass on n''s side
+    gen2 = torch.Generator().manual_seed(5)
+    xi = torch.rand(3, 100_000, generator=gen2, dtype=torch.float64)
+    B = lambda a: a.expand(100_000, *a.shape[1:])  # noqa: E731
+    wo, _, _ = vmf.sample_mixture(B(w_p), B(mu_p), B(kappa_p), *xi)
+    assert float(((wo @ -n_vec[0]) > 0).double().mean()) > 0.8
     _check_sampler(w_p, mu_p, kappa_p, seed=4)
 
 

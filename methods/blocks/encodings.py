@@ -215,3 +215,32 @@ def frequency_encoding(x: torch.Tensor, octaves: int = 12) -> torch.Tensor:
     f = torch.exp2(torch.arange(octaves, dtype=x.dtype, device=x.device)) * math.pi
     a = x[..., None] * f                                                                  # (B, D, J)
     return torch.stack([torch.sin(a), torch.cos(a)], dim=-1).reshape(x.shape[0], -1)
+
+
+def spherical_harmonics_deg2(d: torch.Tensor) -> torch.Tensor:
+    """Real orthonormal SH, bands 0 and 1 (4 features, tiny-cuda-nn "degree 2"): the first four of
+    :func:`spherical_harmonics_deg4`, 1/(2√π), −√3/(2√π)·y, √3/(2√π)·z, −√3/(2√π)·x."""
+    c0, c1 = _SH_C["c0"], _SH_C["c1"]
+    return torch.stack([torch.full_like(d[:, 0], c0), -c1 * d[:, 1], c1 * d[:, 2], -c1 * d[:, 0]], dim=1)
+
+
+def aux_features(normal: torch.Tensor, roughness: torch.Tensor) -> torch.Tensor:
+    """(θ_n/π, φ_n/(2π) in [0, 1), 1 - exp(-r)) from a world shading normal (safe acos) and roughness r."""
+    theta = torch.acos(normal[:, 2].clamp(-1.0, 1.0)) * (1.0 / math.pi)
+    phi = torch.atan2(normal[:, 1], normal[:, 0]) * (1.0 / (2.0 * math.pi))
+    phi = torch.where(phi < 0, phi + 1.0, phi)
+    phi = torch.where(phi >= 1.0, torch.zeros_like(phi), phi)
+    return torch.stack([theta, phi, 1.0 - torch.exp(-roughness)], dim=1)
+
+
+def vertex_aux(normal: torch.Tensor, roughness: torch.Tensor | None) -> torch.Tensor:
+    """The aux inputs DF and NPM share, from the tracer's per-lane roughness (the microfacet alpha
+    scale): r = sqrt(alpha), so sqrt(α) for microfacet lobes, ``principled``'s own roughness (the
+    tracer sends its square), 1 for diffuse BSDFs without a glossy lobe, 0 for smooth ones. No
+    roughness at all means the tracer skipped product inputs because every surface is diffuse, so
+    every lane is r = 1."""
+    if roughness is None:
+        r = torch.ones_like(normal[:, 0])
+    else:
+        r = torch.sqrt(torch.clamp(roughness, min=0.0))
+    return aux_features(normal, r)

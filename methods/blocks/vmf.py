@@ -105,16 +105,54 @@ def _clamped_exp(r: torch.Tensor, lo: float = -10.0, hi: float = 15.0) -> torch.
     return torch.exp(r + (torch.clamp(r, lo, hi) - r).detach())
 
 
-def mixture_from_raw(raw: torch.Tensor):
+def mixture_from_raw(raw: torch.Tensor, straight_through: bool = True):
     """NPM's output parameterisation: (B, 4K) raw network outputs, 4 per lobe (r0, r1, r2, r3) ->
     (weights (B, K), μ (B, K, 3), κ (B, K)): λ = exp(clamp(r0)), w = λ/Σλ; κ = exp(clamp(r1)) in
     [4.5e-5, 3.3e6]; θ = π·σ(r2), φ = 2π·σ(r3), μ in world axes. All-zero outputs (the EMA's start)
-    give equal weights, κ = 1 and μ = (−1, 0, 0)."""
+    give equal weights, κ = 1 and μ = (−1, 0, 0). ``straight_through=False`` is the plain clamp (its
+    gradient is 0 outside [−10, 15]), the port the straight-through form corrects, for ablations."""
     r = raw.reshape(raw.shape[0], -1, 4)
-    lam = _clamped_exp(r[..., 0])
-    kappa = _clamped_exp(r[..., 1])
+    act = _clamped_exp if straight_through else (lambda x: torch.exp(torch.clamp(x, -10.0, 15.0)))
+    lam = act(r[..., 0])
+    kappa = act(r[..., 1])
     theta = math.pi * torch.sigmoid(r[..., 2])
     phi = 2.0 * math.pi * torch.sigmoid(r[..., 3])
     sin_t = torch.sin(theta)
     mu = torch.stack([sin_t * torch.cos(phi), sin_t * torch.sin(phi), torch.cos(theta)], dim=-1)
     return lam / lam.sum(dim=-1, keepdim=True), mu, kappa
+
+
+def sample_mixture_2d(weights, mu, kappa, xi1, xi2):
+    """Sample the mixture with two uniforms: ξ₁ picks the lobe against the cumulative weights and is
+    then rescaled to [0, 1) within the chosen lobe's interval, (ξ₁·W − cdf_{k−1})/w_k, which is again
+    uniform and independent of the choice, and drives the lobe's cos θ (ξ₂ its azimuth). Exact in
+    distribution; the rescaled value keeps log2(1/w_k) fewer bits, harmless at fp32 for any mixture
+    with a handful of lobes. Returns (wo, the mixture's pdf at wo, the chosen lobe)."""
+    cdf = torch.cumsum(weights, dim=-1)
+    x = xi1 * cdf[:, -1]
+    k = torch.searchsorted(cdf.contiguous(), x[:, None].contiguous(), right=True)[:, 0].clamp_(max=weights.shape[1] - 1)
+    lo = torch.where(k > 0, torch.gather(cdf, 1, (k - 1).clamp(min=0)[:, None])[:, 0], torch.zeros_like(x))
+    w_k = torch.gather(weights, 1, k[:, None])[:, 0]
+    xi_lobe = torch.where(w_k > 0, (x - lo) / w_k.clamp(min=1e-38), torch.full_like(x, 0.5))
+    xi_lobe = xi_lobe.clamp(0.0, 1.0 - 2.0 ** -24)
+    mu_k = torch.gather(mu, 1, k[:, None, None].expand(-1, 1, 3))[:, 0]
+    kappa_k = torch.gather(kappa, 1, k[:, None])[:, 0]
+    wo = sample_lobe(mu_k, kappa_k, xi_lobe, xi2)
+    return wo, torch.exp(mixture_log_pdf(wo, weights, mu, kappa)), k
+
+
+COSINE_KAPPA = 2.18853   # the vMF that NPM fits to the clamped cosine lobe max(0, n·ω)
+
+
+def cosine_product(weights, mu, kappa, normal, wi, kappa_c: float = COSINE_KAPPA):
+    """NPM's cosine-aware mixture: every lobe times vMF(n', κ_c), a stand-in for the clamped cosine
+    around the normal face-forwarded to wi (n' = n if n·wi ≥ 0 else −n), in closed form
+    (:func:`product`). Returns (weights', μ', κ') of the normalised product mixture, which
+    approximates q·max(0, cos) and is a valid density in its own right: the new weights are
+    w_k·s_k / Σ_j w_j·s_j, normalised in log space (the code floors the sum at 1e-5 instead, which
+    would leave a sub-normalised mixture where every s_k is tiny)."""
+    sign = torch.where((normal * wi).sum(dim=-1, keepdim=True) >= 0, 1.0, -1.0)
+    n = (normal * sign)[:, None, :].expand_as(mu)
+    mu_p, kappa_p, log_s = product(mu, kappa, n, torch.full_like(kappa, kappa_c))
+    log_w = torch.log(weights.clamp(min=1e-38)) + log_s
+    return torch.softmax(log_w, dim=-1), mu_p, kappa_p

@@ -1,0 +1,143 @@
+"""The tracer-facing half every PyTorch guide shares (DF, NPM, next NIS): a host guide
+(:class:`TorchGuide`) that maps the scene box to the networks' [0, 1]³ position input, moves
+Dr.Jit arrays to torch and back, turns a pass's Records into tensors of the usable ones (dropping and
+counting the non-finite), and counts the bytes its networks and optimizers hold.
+
+Dr.Jit arrays cross to torch through DLPack (``.torch()``), so nothing is touched per element in
+Python and CUDA records stay on the GPU.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from methods.base import ConfigError, Guide
+
+
+def require_torch(what: str):
+    """torch, or one clear line (raised at construction, before any work)."""
+    try:
+        import torch
+    except ImportError:
+        raise ConfigError(f"{what} needs PyTorch: run `make setup` or `pip install torch==2.13.0` "
+                          "(the CPU wheel)") from None
+    return torch
+
+
+def milliseconds_per_call(fn, repeats: int) -> float:
+    """Mean wall time of ``fn()`` over ``repeats`` calls after one untimed call (benchmarks)."""
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats * 1e3
+
+
+def tensor_bytes(tensors) -> int:
+    return int(sum(t.numel() * t.element_size() for t in tensors))
+
+
+def training_bytes(net, optimizers) -> int:
+    """Raw weights, their gradients and the optimizers' moments: what only training needs."""
+    if net is None:
+        return 0
+    total = tensor_bytes(net.parameters()) + tensor_bytes(p.grad for p in net.parameters() if p.grad is not None)
+    for opt in optimizers:
+        total += tensor_bytes(x for state in opt.state.values() for x in state.values() if hasattr(x, "element_size"))
+    return total
+
+
+class TorchGuide(Guide):
+    """Base of the PyTorch guides. Subclasses list the modules to move to CUDA in :meth:`modules`."""
+    host = True
+    product_inputs = "optional"
+
+    def __init__(self, config=None, **overrides):
+        super().__init__(config, **overrides)
+        self.torch = require_torch(f"method '{self.name}'")
+        self.device = self.torch.device("cpu")
+        # position box (centre, extent); the unit cube until prepare() sees the scene
+        self.box = (self.torch.full((3,), 0.5), self.torch.ones(3))
+        self.pixels = 0
+        self.scale = 1.0
+
+    def modules(self) -> list:
+        """Every torch module the guide holds (moved to the GPU under a CUDA variant)."""
+        return []
+
+    def time_ops(self, batch_sizes, repeats: int) -> list[dict]:
+        """Benchmark rows (``bench neural``'s Table 2): per batch size, milliseconds per operation of
+        the method's own networks on random inputs, keys ``batch`` and ``<operation>_ms``."""
+        raise NotImplementedError
+
+    def prepare(self, scene, analysis=None) -> None:
+        """Position box from the scene bounds inflated by 0.5 % of their diagonal (x -> 0.5 + (x -
+        centre)/extent lands in [0, 1]³), the film's pixel count and its ratio to
+        ``config.reference_pixels`` (batch sizes scale with it), and the device."""
+        import mitsuba as mi
+        box = scene.bbox()
+        lo, hi = np.array([float(c) for c in box.min]), np.array([float(c) for c in box.max])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            print(f"warning: {self.name}: scene bounds are not finite; positions are mapped from the unit cube",
+                  file=sys.stderr)
+            lo, hi = np.zeros(3), np.ones(3)
+        pad = 0.005 * float(np.linalg.norm(hi - lo))
+        lo, hi = lo - pad, hi + pad
+        extent = np.maximum(hi - lo, 1e-6)
+        self.box = (self.torch.tensor((lo + hi) / 2, dtype=self.torch.float32),
+                    self.torch.tensor(extent, dtype=self.torch.float32))
+        film = scene.sensors()[0].film()
+        w, h = (int(v) for v in film.crop_size())
+        self.pixels = w * h
+        self.scale = self.pixels / float(self.config.reference_pixels)
+        if mi.variant().startswith("cuda") and self.torch.cuda.is_available():
+            # before any step: Module.to keeps the Parameter objects the EMA and optimizers hold
+            self.device = self.torch.device("cuda")
+            for module in self.modules():
+                module.to(self.device)
+            self.box = tuple(x.to(self.device) for x in self.box)
+
+    # ---- Dr.Jit <-> torch ---------------------------------------------------------------------------
+    def _position(self, p):
+        centre, extent = self.box
+        return 0.5 + (p - centre) / extent
+
+    def _vec(self, x):
+        return self.torch.stack([x.x.torch(), x.y.torch(), x.z.torch()], dim=1).to(self.device)
+
+    @staticmethod
+    def _to_mi(x):
+        import mitsuba as mi
+        return mi.Float(x.float().contiguous().cpu().clone())  # own buffers: torch may reuse its own
+
+    def _to_mi_vec(self, x):
+        import mitsuba as mi
+        f = self._to_mi
+        return mi.Vector3f(f(x[:, 0]), f(x[:, 1]), f(x[:, 2]))
+
+    def _host_tensor(self, a):
+        return self.torch.as_tensor(np.asarray(a, np.float32), device=self.device)
+
+    # ---- records ------------------------------------------------------------------------------------
+    def record_tensors(self, records, names) -> dict:
+        """The named record fields as torch tensors, (N,) or (N, C); None where not recorded."""
+        def tensor(name):
+            value = records.get(name)
+            if value is None:
+                return None
+            x = value.torch().to(self.device)
+            return x.T if x.ndim == 2 else x
+        return {name: tensor(name) for name in names}
+
+    def usable_records(self, r: dict, max_depth: int, finite_fields) -> tuple:
+        """(mask of the records to train on, count dropped): vertices below ``max_depth`` whose
+        ``finite_fields`` are finite and whose pdf is > 0."""
+        torch = self.torch
+        keep = r["bounce"].long() < max_depth
+        ok = torch.isfinite(r["pdf"]) & (r["pdf"] > 0)
+        for name in finite_fields:
+            x = r[name]
+            ok &= torch.isfinite(x).all(dim=1) if x.ndim == 2 else torch.isfinite(x)
+        return keep & ok, int((keep & ~ok).sum())
