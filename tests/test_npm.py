@@ -377,3 +377,44 @@ def test_the_trained_subset_covers_the_image_uniformly(subset, uniform):
     expected = np.bincount(tile, minlength=64) / n * got.size
     p_value = st.chisquare(counts, expected).pvalue
     assert (p_value > 1e-4) == uniform, p_value
+
+
+def test_grid_rows_without_gradient_keep_value_moments_and_step_count():
+    """NPM's optimizer is the masked Adam: a step on records in one corner of the scene leaves every
+    other grid row bit-identical with zero moments and step count 0; the MLP matrices all move."""
+    gen = torch.Generator().manual_seed(13)
+    g = methods.create("npm", {"batch": 256, "min_batch": 128})
+    table = g.trainer.net.grid.table
+    before = table.detach().clone()
+    mats = [m.weight.detach().clone() for m in g.trainer.net.mlp if isinstance(m, torch.nn.Linear)]
+    p = np.full((512, 3), 0.1) + 0.01 * np.asarray(torch.rand(512, 3, generator=gen, dtype=torch.float64))
+    g.update(_records(512, gen, p=p, Li=np.full((512, 3), 3.0)))
+    assert g.stats["steps"] == 2
+    moved = (table.detach() != before).any(dim=1)
+    state = g.trainer.optimizers[0].state[table]
+    assert 0 < int(moved.sum()) < table.shape[0] // 100
+    assert torch.equal(state["step"][~moved], torch.zeros_like(state["step"][~moved]))
+    assert float(state["exp_avg"][~moved].abs().max()) == 0.0 and float(state["exp_avg_sq"][~moved].abs().max()) == 0.0
+    assert int(state["step"].max()) == 2
+    assert all(not torch.equal(a, m.weight.detach()) for a, m in
+               zip(mats, [m for m in g.trainer.net.mlp if isinstance(m, torch.nn.Linear)]))
+    assert g.trainer.ema.steps == 2   # one EMA update per step (its formula: tests/test_df_core.py)
+
+
+def test_guide_counters_reach_the_cell_row(tmp_path):
+    """A cell's row carries the guide's own counters (steps, dropped records, zeroed and clamped
+    gradients), so a run that lost training data says so in the results."""
+    import json
+
+    from harness import config, runner
+    path = tmp_path / "npm-row.yaml"
+    path.write_text("name: npm-row\nscenes: [furnace]\nmethods: [npm]\nbudget: {spp: 16}\nspp_per_pass: 4\n"
+                    "runs: 1\nwidth: 8\nheight: 8\nmetrics: {reference_spp: 16}\n")
+    exp = config.load(str(path))
+    scene, _ = scenes.load("furnace", 8, 8)
+    ref = np.full((8, 8, 3), scenes.furnace_expected(6), np.float32)
+    row, _, _ = runner.run_cell(exp, scene, ref, exp.methods[0], 0)
+    summary = json.loads(row["guide_summary"])
+    for key in ("steps", "dropped_nonfinite", "gradients_zeroed", "gradients_clamped", "skipped_nonfinite_steps"):
+        assert key in summary, key
+    assert summary["passes"] == 1 and summary["bsdf_fraction"] == 0.5
