@@ -32,6 +32,8 @@ REGISTRY: dict[str, Entry] = {
                      "distribution factorization, linear bins, no radiance cache"),
     "npm": Entry("methods.npm:NeuralParametricMixtures", {},
                  "neural parametric mixtures: 8 network-predicted vMF lobes (Dong et al. 2023)"),
+    "nis": Entry("methods.nis:NeuralImportanceSampling", {},
+                 "neural importance sampling: piecewise-quadratic coupling flows on the sphere (Müller et al. 2019)"),
 }
 
 

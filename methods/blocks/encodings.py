@@ -244,3 +244,17 @@ def vertex_aux(normal: torch.Tensor, roughness: torch.Tensor | None) -> torch.Te
     else:
         r = torch.sqrt(torch.clamp(roughness, min=0.0))
     return aux_features(normal, r)
+
+
+def one_blob_gaussian(x: torch.Tensor, bins: int = 32) -> torch.Tensor:
+    """NIS's one-blob: (B, D) values in [0, 1] -> (B, D*bins), bin j of a value s holding
+    exp(-d²/2) with d = (s - c_j)·bins and centres c_j = (j + 1/2)/bins: a Gaussian of σ = 1/bins and
+    peak 1, unnormalised, no wrap-around. Entries with d² > 50 (below e^-25) are exactly 0: their
+    float32 values would be denormals, which make the next matmul several times slower on CPU.
+    Layout: value-major."""
+    centres = (torch.arange(bins, dtype=x.dtype, device=x.device) + 0.5) * (1.0 / bins)
+    d = (x.clamp(0.0, 1.0)[..., None] - centres) * bins
+    d2 = d * d
+    far = d2 > 50.0
+    e = torch.exp(-0.5 * torch.clamp(d2, max=50.0))
+    return torch.where(far, torch.zeros_like(e), e).reshape(x.shape[0], -1)

@@ -75,7 +75,7 @@ class TorchGuide(Guide):
     def prepare(self, scene, analysis=None) -> None:
         """Position box from the scene bounds inflated by 0.5 % of their diagonal (x -> 0.5 + (x -
         centre)/extent lands in [0, 1]³), the film's pixel count and its ratio to
-        ``config.reference_pixels`` (batch sizes scale with it), and the device."""
+        ``config.reference_pixels`` where the config has one (batch sizes scale with it), and the device."""
         import mitsuba as mi
         box = scene.bbox()
         lo, hi = np.array([float(c) for c in box.min]), np.array([float(c) for c in box.max])
@@ -91,7 +91,8 @@ class TorchGuide(Guide):
         film = scene.sensors()[0].film()
         w, h = (int(v) for v in film.crop_size())
         self.pixels = w * h
-        self.scale = self.pixels / float(self.config.reference_pixels)
+        reference = getattr(self.config, "reference_pixels", None)   # a method whose batches scale with the image
+        self.scale = self.pixels / float(reference) if reference else 1.0
         if mi.variant().startswith("cuda") and self.torch.cuda.is_available():
             # before any step: Module.to keeps the Parameter objects the EMA and optimizers hold
             self.device = self.torch.device("cuda")
