@@ -42,7 +42,6 @@ densities to uniform; not needed with the hand-written PQ), the optional radianc
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 import torch
@@ -503,13 +502,9 @@ class NeuralImportanceSampling(TorchGuide):
 
     def update(self, records) -> UpdateResult:
         c = self.config
-        self.stats["passes"] += 1
-        spp = max(int(records.spp or 1), 1)
-        b, rejected = self._select(records)
-        if b is None:
-            self.stats["skipped_passes"] += 1
-            print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
-            return UpdateResult(rejected=rejected, stats={"skipped": 1})
+        b, rejected, spp, skip = self.begin_update(records)
+        if skip is not None:
+            return skip
         n = b["p"].shape[0]
         sizes = batch_plan(n // spp, c.batch, min(c.min_batch, c.batch), c.steps_per_frame) * spp
         if sizes:

@@ -52,7 +52,6 @@ methods in its comparisons; every preset here has it off), the learned selection
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 
 import mitsuba as mi
@@ -292,13 +291,9 @@ class NeuralParametricMixtures(TorchGuide):
 
     def update(self, records) -> UpdateResult:
         torch, c = self.torch, self.config
-        self.stats["passes"] += 1
-        spp = max(int(records.spp or 1), 1)
-        b, rejected = self._select(records)
-        if b is None:
-            self.stats["skipped_passes"] += 1
-            print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
-            return UpdateResult(rejected=rejected, stats={"skipped": 1})
+        b, rejected, spp, skip = self.begin_update(records)
+        if skip is not None:
+            return skip
         F = self.targets(b)
         self.stats["zero_target_records"] += int((F == 0).sum())
         n = F.shape[0]

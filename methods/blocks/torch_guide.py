@@ -132,6 +132,19 @@ class TorchGuide(Guide):
             return x.T if x.ndim == 2 else x
         return {name: tensor(name) for name in names}
 
+    def begin_update(self, records):
+        """The start every training pass shares: count it, take its usable records (the subclass's
+        ``_select(records)`` -> (tensors or None, count rejected)) and its spp. Returns (batch, rejected,
+        spp, skip): ``skip`` is the UpdateResult to return when no record was usable (warned about)."""
+        from methods.base import UpdateResult
+        self.stats["passes"] += 1
+        batch, rejected = self._select(records)
+        if batch is None:
+            self.stats["skipped_passes"] += 1
+            print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
+            return None, rejected, 1, UpdateResult(rejected=rejected, stats={"skipped": 1})
+        return batch, rejected, max(int(records.spp or 1), 1), None
+
     def usable_records(self, r: dict, max_depth: int, finite_fields) -> tuple:
         """(mask of the records to train on, count dropped): vertices below ``max_depth`` whose
         ``finite_fields`` are finite and whose pdf is > 0."""
