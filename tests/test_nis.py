@@ -396,3 +396,11 @@ def test_presets_and_the_paper_network_sizes():
     with torch.no_grad():
         a = gpu._alpha(ctx)
     assert float(a.min()) >= 0.05 and float(a.max()) <= 0.95 and float(a.max()) > 0.9
+
+
+def test_time_ops_rows_leave_the_guide_untrained():
+    g = methods.create("nis")
+    before = [p.detach().clone() for p in g.flow.parameters()]
+    rows = g.time_ops([256], repeats=1)
+    assert [r["batch"] for r in rows] == [256] and all(rows[0][k] > 0 for k in ("sample_ms", "density_ms", "train_step_ms"))
+    assert all(torch.equal(a, b) for a, b in zip(before, g.flow.parameters())) and g.stats["steps"] == 0

@@ -418,3 +418,8 @@ def test_guide_counters_reach_the_cell_row(tmp_path):
     for key in ("steps", "dropped_nonfinite", "gradients_zeroed", "gradients_clamped", "skipped_nonfinite_steps"):
         assert key in summary, key
     assert summary["passes"] == 1 and summary["bsdf_fraction"] == 0.5
+
+
+def test_time_ops_rows():
+    rows = methods.create("npm").time_ops([256], repeats=1)
+    assert rows[0]["batch"] == 256 and all(rows[0][k] > 0 for k in ("infer_ms", "guide_ms", "train_step_ms"))
