@@ -261,7 +261,7 @@ def write_report(folder: str) -> dict:
     budget = f"{runs['budget_kind'].iloc[0]} budget {runs['budget'].iloc[0]:g}"
     R = int(summary["R"].max())
     definition = metrics.DEFINITION.replace("mean of R runs", f"mean of {R} runs")
-    lines = [f"# {runs['experiment'].iloc[0]}: relMSE ({budget})", "",
+    lines = [f"# {_experiment_name(folder, runs)}: relMSE ({budget})", "",
              "| scene | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     tex = ["% \\newcommand{\\first}[1]{\\textbf{#1}} \\newcommand{\\second}[1]{\\underline{#1}} "
            "\\newcommand{\\third}[1]{\\textit{#1}}",
@@ -288,6 +288,19 @@ def write_report(folder: str) -> dict:
     write_atomic(paths["ranking"], _ranking(summary, methods, definition, runs=runs, scenes=scenes, floors=floors))
     paths["plots"] = _plots(conv, folder, scenes, methods)
     return paths
+
+
+def _experiment_name(folder, runs) -> str:
+    """The folder's experiment (its resolved config), not the name stored in its first cell: a cell is
+    reused by any experiment whose settings give it the same key, so it may carry another name."""
+    path = os.path.join(folder, "config.resolved.yaml")
+    if os.path.exists(path):
+        import yaml
+        with open(path) as fh:
+            name = (yaml.safe_load(fh) or {}).get("name")
+        if name:
+            return str(name)
+    return str(runs["experiment"].iloc[0])
 
 
 def _order(folder, runs):

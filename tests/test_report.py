@@ -163,3 +163,13 @@ def test_old_runs_without_new_columns_and_distinct_provenance(tmp_path):
     assert "- door: reference floor: not measured" in md and "(8192 spp)" in md
     rank = open(paths["ranking"]).read()
     assert "| door | ppg | 2 |" in rank
+
+
+def test_title_is_the_folders_experiment_not_a_reused_cells(tmp_path):
+    """Cells are shared by every experiment whose settings give them the same key (door.yaml reuses a
+    narrower run's PT cells), so the table is titled by the folder's resolved config."""
+    folder = _write(tmp_path / "door", [_row("door", m, s, 0.1 + 0.01 * s) for m in ("pt", "ppg") for s in SEEDS])
+    with open(os.path.join(folder, "config.resolved.yaml"), "w") as fh:
+        fh.write("name: door\nscenes: [door]\nmethods: [{label: pt, method: pt}, {label: ppg, method: ppg}]\n")
+    paths = report.write_report(folder)
+    assert open(paths["table_md"]).read().startswith("# door: relMSE")
