@@ -236,7 +236,7 @@ class CouplingFlow(nn.Module):
             return (pl_masses(raw, self.m_min),)
         return pq_knots(raw[:, :self.bins], raw[:, self.bins:], self.w_min, self.soft_clip)
 
-    def _apply(self, fn_pl, fn_pq, x, params):
+    def _coupling(self, fn_pl, fn_pq, x, params):
         return (fn_pl if self.coupling == "pl" else fn_pq)(x, *params)
 
     def log_density(self, u, pre: list):
@@ -245,9 +245,9 @@ class CouplingFlow(nn.Module):
         log_q = torch.zeros_like(u0)
         for layer in range(len(self.nets)):
             if self.transformed(layer) == 1:
-                u1, lq = self._apply(pl_forward, pq_forward, u1, self._spline(layer, pre[layer], u0))
+                u1, lq = self._coupling(pl_forward, pq_forward, u1, self._spline(layer, pre[layer], u0))
             else:
-                u0, lq = self._apply(pl_forward, pq_forward, u0, self._spline(layer, pre[layer], u1))
+                u0, lq = self._coupling(pl_forward, pq_forward, u0, self._spline(layer, pre[layer], u1))
             log_q = log_q + lq
         return log_q
 
@@ -257,9 +257,9 @@ class CouplingFlow(nn.Module):
         log_q = torch.zeros_like(z0)
         for layer in reversed(range(len(self.nets))):
             if self.transformed(layer) == 1:
-                z1, lq = self._apply(pl_inverse, pq_inverse, z1, self._spline(layer, pre[layer], z0))
+                z1, lq = self._coupling(pl_inverse, pq_inverse, z1, self._spline(layer, pre[layer], z0))
             else:
-                z0, lq = self._apply(pl_inverse, pq_inverse, z0, self._spline(layer, pre[layer], z1))
+                z0, lq = self._coupling(pl_inverse, pq_inverse, z0, self._spline(layer, pre[layer], z1))
             log_q = log_q + lq
         return torch.stack([z0, z1], dim=1), log_q
 

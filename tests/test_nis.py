@@ -404,3 +404,12 @@ def test_time_ops_rows_leave_the_guide_untrained():
     rows = g.time_ops([256], repeats=1)
     assert [r["batch"] for r in rows] == [256] and all(rows[0][k] > 0 for k in ("sample_ms", "density_ms", "train_step_ms"))
     assert all(torch.equal(a, b) for a, b in zip(before, g.flow.parameters())) and g.stats["steps"] == 0
+
+
+def test_the_flow_moves_between_devices_and_dtypes():
+    """``Module.to`` (what prepare does under a CUDA variant) goes through nn.Module._apply, which the
+    flow must not shadow."""
+    g = methods.create("nis")
+    g.flow.to(torch.device("cpu"))
+    flow = g.flow.double()
+    assert all(p.dtype == F64 for p in flow.parameters())
