@@ -167,6 +167,25 @@ def bench_method(args) -> int:
     return 0
 
 
+def create_variant(spec: str):
+    """A guide from ``name`` or ``name:key=value,key=value`` (e.g. ``df-l:inference=torch``), values
+    read as YAML scalars; the guide reports as the whole spec."""
+    import yaml
+
+    import methods
+    from harness.backend import UserError
+    name, _, options = spec.partition(":")
+    overrides = {}
+    for item in filter(None, options.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise UserError(f"bench: '{spec}': options must be key=value, got '{item}'")
+        overrides[key.strip()] = yaml.safe_load(value)
+    guide = methods.create(name, overrides)
+    guide.name = spec
+    return guide
+
+
 def bench_neural(args) -> int:
     """A neural guide's cost in the shape of the DF supplement's Tables 2-4, on one scene (default door).
 
@@ -219,7 +238,7 @@ def bench_neural(args) -> int:
                           "cache": memory_guiding["cache"]}}
     sides = {args.method: tracer}
     for other in args.compare:
-        t_other = Tracer(scene, TracerConfig(), methods.create(other))
+        t_other = Tracer(scene, TracerConfig(), create_variant(other))
         if t_other.guide.needs_training:
             for i in range(args.train_passes):
                 learn_from_pass(t_other.guide, t_other.render_pass(args.spp, 100 + i, collect=True))
@@ -238,7 +257,7 @@ def bench_neural(args) -> int:
             ratios[name].append(times[name][-1] / times["pt"][-1])
     cost = {name: statistics.median(v) for name, v in ratios.items()}
     result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
-              "train_passes": args.train_passes, "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
+              "train_passes": args.train_passes, "inference_in_kernel": not (guide.host or guide.compact_queries), "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
               "device": prov.get("device"), "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
               "guiding_pass_seconds_median": {name: statistics.median(v) for name, v in times.items()},
               "guiding_cost_vs_pt_median": cost, "stats": frozen}
@@ -248,7 +267,9 @@ def bench_neural(args) -> int:
     for row in table2:
         print(f"| {row['batch']} | " + " | ".join(f"{row[k]:.2f}" for k in cols) + " |")
     total = sum(parts.values())
-    print(f"Table 3 ({args.train_passes} training passes of {args.spp} spp, s and share): "
+    in_kernel = not (guide.host or guide.compact_queries)
+    fused = " [method inference runs inside the tracer's kernels: counted in raytrace]" if in_kernel else ""
+    print(f"Table 3 ({args.train_passes} training passes of {args.spp} spp, s and share){fused}: "
           + ", ".join(f"{k} {v:.2f} ({100 * v / total:.0f}%)" for k, v in parts.items()))
     mb = lambda b: f"{b / 2 ** 20:.1f} MB"  # noqa: E731
     print("Table 4: " + "; ".join(f"{phase}: " + ", ".join(f"{k} {mb(v)}" for k, v in m.items())

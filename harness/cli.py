@@ -72,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "run-time split (3), memory (4), guiding-only cost vs PT")
     bd.add_argument("method", nargs="?", default="df-l", help="df-l, df-n, df-l-nc, npm")
     bd.add_argument("--compare", nargs="*", default=[], metavar="METHOD",
-                    help="other methods whose guiding-only passes are timed in the same rounds (e.g. df-l)")
+                    help="other methods whose guiding-only passes are timed in the same rounds (e.g. df-l, or "
+                         "df-l:inference=torch for a method with options)")
     bd.add_argument("--scene", default="door")
     bd.add_argument("--train-passes", type=_positive("--train-passes"), default=8)
     bd.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per pass")

@@ -214,11 +214,13 @@ class Tracer:
     # Public API
     # ------------------------------------------------------------------------------------------
     def execution(self, collect: bool) -> str:
-        """Which loop a pass runs in: records and host guides need the wavefront."""
+        """Which loop a pass runs in: records, host guides and guides that take compacted queries
+        need the wavefront."""
         mode = self.config.execution
-        if collect or self.guide.host:
+        if collect or self.guide.host or self.guide.compact_queries:
             if mode == "megakernel":
-                raise ConfigError("execution 'megakernel' cannot run host guides or collect training records")
+                raise ConfigError("execution 'megakernel' cannot run host guides, guides that take compacted "
+                                  "queries, or collect training records")
             return "wavefront"
         return "megakernel" if mode == "auto" else mode
 
@@ -556,8 +558,9 @@ class Tracer:
         return out
 
     def _guide_vertex(self, query, u2, wo_bsdf, wo_em, guided, evaluated, pick=None) -> GuideVertex:
-        """Ask the guide; host guides get an evaluated, compacted batch of the lanes that need it."""
-        if not self.guide.host:
+        """Ask the guide; host guides (and Dr.Jit guides with ``compact_queries``) get an evaluated,
+        compacted batch of the lanes that need it."""
+        if not (self.guide.host or self.guide.compact_queries):
             return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided, pick=pick)
         # Evaluate the first half of the bounce once, so the second kernel reads it instead of
         # recomputing the intersection (one intersection per vertex, not two).

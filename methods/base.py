@@ -257,6 +257,11 @@ class Guide:
     bsdf_only: ClassVar[bool] = False
     #: True for guides computed outside Dr.Jit (PyTorch/NumPy); they need the per-bounce wavefront.
     host: ClassVar[bool] = False
+    #: True for a Dr.Jit guide whose per-query cost dwarfs the tracer's own (a network evaluated in
+    #: the kernels, DF's default): the tracer then runs it like a host guide, between two kernels of
+    #: the per-bounce wavefront on the compacted lanes that need a query, so no SIMD lane computes a
+    #: query for a finished path (measured faster than the megakernel), and its time is measured.
+    compact_queries: ClassVar[bool] = False
     #: Record fields the guide learns from; empty means the method needs no training passes.
     record_fields: ClassVar[frozenset] = frozenset()
     #: BSDF inputs in the query (roughness): "none", "optional" (skipped on diffuse-only scenes, the

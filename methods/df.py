@@ -8,8 +8,10 @@ grid plus a bias-free MLP (``methods/df_core.py`` holds the networks, losses and
 encodings, masked Adam and the EMA come from ``methods/blocks``). This module is the guide: the
 tracer contract, training records to targets (the NRC rewrite), batching and the schedule.
 
-Per vertex (a host guide: PyTorch on compacted batches of the wavefront's live smooth lanes). DF's
-alpha is constant, so the tracer draws the strategy first and passes ``pick``; the θ-network runs once,
+Per vertex, on the compacted batch of the wavefront's live smooth lanes, evaluated in Dr.Jit by
+default (``inference: jit``: :class:`JitDF`, the EMA weights exported into the tracer's kernels after
+every training pass, MLPs as Dr.Jit cooperative vectors, no torch round trip) or in PyTorch
+(``inference: torch``, the reference path; ``auto`` picks it under a CUDA variant). DF's alpha is constant, so the tracer draws the strategy first and passes ``pick``; the θ-network runs once,
 the φ-network once at the u that will be used (the guide's sample on picked lanes, the BSDF sample's
 u otherwise), and once more at the NEE direction (NEE only). The φ-network's grid, SH and
 OneBlob features are computed once and reused for the NEE pass. All rendering uses the EMA weights.
@@ -58,12 +60,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from methods.blocks.sphere import dir_to_square_theta_torch
+from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch
 from methods.blocks.batches import batch_plan, nrc_batch_plan
 from methods.base import NEXT_VERTEX_FIELDS, ConfigError, GuideConfig, GuideVertex, UpdateResult
 from methods.blocks.torch_guide import TorchGuide, tensor_bytes, training_bytes
 
 INTERPOLATIONS = ("linear", "nearest")
+INFERENCE = ("auto", "jit", "torch")
 POSITION_ENCODINGS = ("dense_grid",)
 SUBSETS = ("random", "prefix")
 
@@ -98,6 +101,7 @@ class DFConfig(GuideConfig):
     reference_pixels: int = 921600      # 1280x720: the batch constants' resolution (scaled)
     max_train_depth: int = 4            # records at vertices 0..3 train
     training_subset: str = "random"     # random | prefix (released code: first records in buffer order)
+    inference: str = "auto"             # jit (in the tracer's kernels) | torch (host batches) | auto: jit on LLVM
     seed: int = 0
 
     def __post_init__(self):
@@ -106,6 +110,8 @@ class DFConfig(GuideConfig):
         if self.position_encoding not in POSITION_ENCODINGS:
             raise ConfigError(f"position_encoding must be one of {', '.join(POSITION_ENCODINGS)}, "
                               f"got '{self.position_encoding}'")
+        if self.inference not in INFERENCE:
+            raise ConfigError(f"inference must be one of {', '.join(INFERENCE)}, got '{self.inference}'")
         if self.training_subset not in SUBSETS:
             raise ConfigError(f"training_subset must be one of {', '.join(SUBSETS)}, got '{self.training_subset}'")
         for key in ("n_theta", "n_phi"):
@@ -141,6 +147,90 @@ def rewrite_targets(bsdf_cos, Li, next_Le, next_query, S_own, S_next, clamp_nega
     return (bsdf_cos * L_hat).mean(dim=1)
 
 
+class JitDF:
+    """The EMA :class:`~methods.df_core.DFNetwork` exported for evaluation inside the tracer's Dr.Jit
+    kernels (:mod:`methods.blocks.jit_nn`): the same inputs, grids, MLPs and binned densities as the
+    torch guide helpers (``guide_vertex``, ``guide_sample``, ``guide_pdf``), per lane, with no host
+    round trip. Rebuilt whenever the EMA weights change (after every training pass)."""
+
+    def __init__(self, net, box, mode: str):
+        from methods.blocks import jit_nn
+        self.jn, self.mode = jit_nn, mode
+        self.n_theta, self.oneblob_bins, self.triangle_frequencies = net.n_theta, net.oneblob_bins, net.triangle_frequencies
+        self.theta_pad, self.phi_pad = net.theta_pad, net.phi_pad
+        self.grid = jit_nn.JitDenseGrid(net.theta_grid)          # θ and φ grids share one geometry
+        self.theta_table = jit_nn.JitDenseGrid.table(net.theta_grid)
+        self.phi_table = jit_nn.JitDenseGrid.table(net.phi_grid)
+        self.theta_mlp, self.phi_mlp = jit_nn.JitMLP(net.theta_mlp), jit_nn.JitMLP(net.phi_mlp)
+        centre, extent = (x.detach().cpu().numpy().astype(float) for x in box)
+        self.centre, self.extent = [float(c) for c in centre], [float(e) for e in extent]
+        self.nbytes = int(4 * (2 * net.theta_grid.table.numel())) + self.theta_mlp.nbytes + self.phi_mlp.nbytes
+
+    def encode(self, query):
+        """(θ grid features, φ grid features, SH | OneBlob) of a query: one grid lookup for both nets."""
+        jn = self.jn
+        pos = [0.5 + (query.p[k] - self.centre[k]) / self.extent[k] for k in range(3)]
+        rows = self.grid.lookup(pos)
+        shared = jn.spherical_harmonics_deg4(query.wi) + jn.one_blob(jn.vertex_aux(query.n, query.roughness),
+                                                                     self.oneblob_bins)
+        return self.grid.interpolate(self.theta_table, rows), self.grid.interpolate(self.phi_table, rows), shared
+
+    def theta(self, enc) -> list:
+        g_theta, _, shared = enc
+        return self.jn.bin_densities(self.theta_mlp(g_theta + shared + self.jn.ones(shared[0], self.theta_pad)))
+
+    def phi(self, enc, u) -> list:
+        """φ bins conditioned on u (continuous for DF-L, its θ-bin's start for DF-N)."""
+        import drjit as dr
+        _, g_phi, shared = enc
+        if self.mode == "nearest":
+            u = dr.minimum(dr.floor(u * self.n_theta), self.n_theta - 1) * (1.0 / self.n_theta)
+        tri = self.jn.triangle_wave(u, self.triangle_frequencies)
+        return self.jn.bin_densities(self.phi_mlp(g_phi + shared + tri + self.jn.ones(u, self.phi_pad)))
+
+    def pdf_at(self, P_theta, enc, d):
+        """Solid-angle density at world direction d, given the θ bins (one more φ pass)."""
+        jn = self.jn
+        u, v = jn.dir_to_square_theta(d)
+        return (jn.pdf_1d(P_theta, u, self.mode) * jn.pdf_1d(self.phi(enc, u), v, self.mode)
+                * SQUARE_TO_SOLID_ANGLE)
+
+    def sample(self, query, u2):
+        jn, mode = self.jn, self.mode
+        enc = self.encode(query)
+        P_theta = self.theta(enc)
+        u, p_u = jn.sample_1d(P_theta, u2.x, mode)
+        v, p_v = jn.sample_1d(self.phi(enc, u), u2.y, mode)
+        return jn.square_to_dir_theta(u, v), p_u * p_v * SQUARE_TO_SOLID_ANGLE
+
+    def pdf(self, query, wo):
+        enc = self.encode(query)
+        return self.pdf_at(self.theta(enc), enc, wo)
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, pick):
+        """(wo, pdf_wo, pdf_bsdf, pdf_nee) as ``df_core.guide_vertex``: one θ pass, one φ pass at the u
+        that will be used (the guide's sample where ``pick``, the BSDF sample's elsewhere), one φ pass
+        at the light direction (zero where the tracer sampled no light)."""
+        import drjit as dr
+        jn, mode = self.jn, self.mode
+        enc = self.encode(query)
+        P_theta = self.theta(enc)
+        u_b, v_b = jn.dir_to_square_theta(wo_bsdf)
+        if pick is None:    # no strategy given: every lane samples, the BSDF direction gets its own φ pass
+            wo, pdf_wo = self.sample(query, u2)
+            return wo, pdf_wo, self.pdf_at(P_theta, enc, wo_bsdf), self.pdf_at(P_theta, enc, wo_nee)
+        u_g, _ = jn.sample_1d(P_theta, u2.x, mode)
+        u = dr.select(pick, u_g, u_b)
+        P_phi = self.phi(enc, u)
+        v_g, _ = jn.sample_1d(P_phi, u2.y, mode)
+        v = dr.select(pick, v_g, v_b)
+        wo = dr.select(pick, jn.square_to_dir_theta(u, v), wo_bsdf)
+        q = jn.pdf_1d(P_theta, u, mode) * jn.pdf_1d(P_phi, v, mode) * SQUARE_TO_SOLID_ANGLE
+        has_light = dr.squared_norm(wo_nee) > 0.5
+        q_nee = dr.select(has_light, self.pdf_at(P_theta, enc, wo_nee), 0.0)
+        return wo, q, q, q_nee
+
+
 class DistributionFactorization(TorchGuide):
     """DF-L by default; ``interpolation: nearest`` is DF-N, ``radiance_cache: false`` is DF-L w/o cache."""
     Config = DFConfig
@@ -167,6 +257,26 @@ class DistributionFactorization(TorchGuide):
                       "nrc_negative_clamped": 0}
         self.last_loss = math.nan
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
+        # Render-time evaluation: in the tracer's Dr.Jit kernels (JitDF) by default, or as host torch
+        # batches (the reference path; auto picks it under a CUDA variant, where torch runs on the GPU).
+        self.inference_path = self._resolve_inference(c.inference)
+        self.host = self.inference_path == "torch"
+        self.compact_queries = not self.host   # measured: 0.53 s against 0.75 s in the megakernel (door, 4 spp)
+        self.jit = None
+
+    @staticmethod
+    def _resolve_inference(choice: str) -> str:
+        if choice != "auto":
+            return choice
+        import mitsuba as mi
+        variant = mi.variant() or ""
+        return "torch" if variant.startswith("cuda") else "jit"
+
+    def _jit_net(self) -> JitDF:
+        """The Dr.Jit export of the current EMA weights (built once per weight change)."""
+        if self.jit is None:
+            self.jit = JitDF(self.inference, self.box, self.config.interpolation)
+        return self.jit
 
     # ---- setup ---------------------------------------------------------------------------------------
     @property
@@ -179,6 +289,9 @@ class DistributionFactorization(TorchGuide):
     def prepare(self, scene, analysis=None) -> None:
         super().prepare(scene, analysis)
         self.inference = self.trainer.ema.module
+        self.jit = None
+        if not self.host:
+            self._jit_net()   # built here, outside the tracer's symbolic loop
 
     # ---- inputs -----------------------------------------------------------------------------
     def _aux(self, n, roughness):
@@ -190,6 +303,10 @@ class DistributionFactorization(TorchGuide):
         import mitsuba as mi
         torch, core, mode = self.torch, self.core, self.config.interpolation
         m = dr.width(u2)
+        if not self.host:
+            wo, pdf_wo, pdf_bsdf, pdf_nee = self._jit_net().vertex(query, u2, wo_bsdf, wo_nee, pick)
+            return GuideVertex(alpha=dr.full(mi.Float, self.fixed_bsdf_fraction, m), wo=wo, pdf_wo=pdf_wo,
+                               pdf_bsdf=pdf_bsdf, pdf_nee=pdf_nee)
         with torch.inference_mode():
             pos, wi, aux = self._query_inputs(query)
             xi_u, xi_v = u2.x.torch().to(self.device), u2.y.torch().to(self.device)
@@ -214,6 +331,8 @@ class DistributionFactorization(TorchGuide):
 
     def sample(self, query, u2, active):
         import mitsuba as mi
+        if not self.host:
+            return self._jit_net().sample(query, u2)
         with self.torch.inference_mode():
             wo, pdf, _, _ = self.core.guide_sample(self.inference, *self._query_inputs(query),
                                                    u2.x.torch().to(self.device), u2.y.torch().to(self.device),
@@ -222,6 +341,8 @@ class DistributionFactorization(TorchGuide):
         return mi.Vector3f(f(wo[:, 0]), f(wo[:, 1]), f(wo[:, 2])), f(pdf)
 
     def pdf(self, query, wo, active):
+        if not self.host:
+            return self._jit_net().pdf(query, wo)
         with self.torch.inference_mode():
             q = self.core.guide_pdf(self.inference, *self._query_inputs(query), self._vec(wo), self.config.interpolation)
         return self._to_mi(q)
@@ -266,6 +387,9 @@ class DistributionFactorization(TorchGuide):
         else:
             F = (batch["bsdf_cos"] * batch["Li"]).mean(dim=1)
         self._df_steps(batch, F, spp)
+        self.jit = None
+        if not self.host:
+            self._jit_net()   # the next pass renders with the new EMA weights
         return UpdateResult(rejected=rejected, cache_train_seconds=self.timing["cache_train_seconds"],
                             cache_query_seconds=self.timing["cache_query_seconds"],
                             stats={"loss": self.last_loss, "df_steps": self.stats["df_steps"]})
@@ -375,10 +499,11 @@ class DistributionFactorization(TorchGuide):
         cache = 0
         if self.nrc is not None:
             cache = tensor_bytes(self.nrc.ema.module.parameters()) + training_bytes(self.nrc.net, [self.nrc.optimizer])
-        return {"method_inference": tensor_bytes(self.trainer.ema.module.parameters()),
+        jit = 0 if self.jit is None else self.jit.nbytes   # the Dr.Jit copy the kernels read
+        return {"method_inference": tensor_bytes(self.trainer.ema.module.parameters()) + jit,
                 "method_training": training_bytes(self.trainer.net, self.trainer.optimizers), "cache": cache}
 
-    # ---- export (a later step moves inference into the Dr.Jit kernel) ---------------------------------
+    # ---- export -------------------------------------------------------------------------------------
     def export_weights(self) -> dict:
         """Everything inference needs, as NumPy: the EMA networks' tensors (grid tables, bias-free MLP
         matrices, keyed by module path), the position box, and the config (bins, encodings)."""
@@ -395,4 +520,5 @@ class DistributionFactorization(TorchGuide):
         self.inference.load_state_dict(state)
         self.box = (torch.as_tensor(weights["box.centre"], device=self.device),
                     torch.as_tensor(weights["box.extent"], device=self.device))
+        self.jit = None
 

@@ -228,10 +228,12 @@ def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significanc
     if not np.all(np.isfinite(values)):
         problems.append(f"pdf not finite at {np.mean(~np.isfinite(values)):.2%} of directions")
     else:
-        # Share of the target's mass where the guide cannot sample. 0.00 % for PPG, VAPG, DF-N and DF-L
-        # after these fits (400k directions); a little is allowed, because a D-tree leaf that got no
+        # Share of the target's mass where the guide cannot sample. 0.00 % for PPG, VAPG and DF-N
+        # after these fits (1M directions); a little is allowed, because a D-tree leaf that got no
         # record in its building iteration has pdf 0 and the BSDF share of the mixture covers it.
-        missed = float(target[values <= 0].sum() / target.sum())
+        # A subnormal pdf counts as 0: no sampler reaches it, and Dr.Jit's kernels flush it to 0
+        # (so a guide's support does not depend on whether it is evaluated in torch or in Dr.Jit).
+        missed = float(target[values < np.finfo(np.float32).tiny].sum() / target.sum())
         if not missed < 1e-3:
             problems.append(f"pdf is 0 where {missed:.2%} of the target's mass lies")
     return problems

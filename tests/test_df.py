@@ -197,8 +197,15 @@ def test_df_n_passes_the_shared_mitsuba_chi2_contract():
         assert test.pdf_sum == pytest.approx(1.0, abs=0.01)
 
 
-def test_vertex_batch_through_drjit_matches_host_evaluation():
-    s, t, g = trained()
+@pytest.mark.parametrize("inference", ["jit", "torch"])
+def test_vertex_batch_through_drjit_matches_host_evaluation(inference):
+    """Both render-time paths against the torch helpers: in-kernel Dr.Jit (the default) and host
+    torch. The Dr.Jit path agrees to float round-off (its own exp/atan2, another summation order), which
+    DF-L's φ-net amplifies: its triangle-wave input has frequencies up to 2^10 in u, so a sampled u
+    that differs by 1e-7 moves the φ features by ~4e-4; hence the looser tolerances."""
+    s, t, g = trained(inference=inference)
+    assert g.host == (inference == "torch")
+    atol, rtol = (1e-3, 3e-3) if inference == "jit" else (1e-5, 1e-4)
     p, n, wi = queries(512, seed=3)
     rng = np.random.default_rng(4)
     u2 = rng.random((512, 2)).astype(np.float32)
@@ -211,13 +218,13 @@ def test_vertex_batch_through_drjit_matches_host_evaluation():
     gv = g.vertex(q, mi.Point2f(u2.T.copy()), V(wo_b), V(wo_b), mi.Bool(True), pick=mi.Bool(pick))
     wo = np.array(gv.wo).T
     _, pdf_s = g.sample_np(p, n, wi, u2)
-    assert np.allclose(wo[pick], g.sample_np(p, n, wi, u2)[0][pick], atol=1e-5)
-    assert np.allclose(np.array(gv.pdf_wo)[pick], pdf_s[pick], rtol=1e-4)
+    assert np.allclose(wo[pick], g.sample_np(p, n, wi, u2)[0][pick], atol=atol)
+    assert np.allclose(np.array(gv.pdf_wo)[pick], pdf_s[pick], rtol=rtol)
     at_bsdf = g.pdf_np(p, n, wi, wo_b)
-    assert np.allclose(np.array(gv.pdf_bsdf)[~pick], at_bsdf[~pick], rtol=1e-4)
-    assert np.allclose(np.array(gv.pdf_nee), at_bsdf, rtol=1e-4)        # second φ pass at the light
+    assert np.allclose(np.array(gv.pdf_bsdf)[~pick], at_bsdf[~pick], rtol=rtol)
+    assert np.allclose(np.array(gv.pdf_nee), at_bsdf, rtol=rtol)        # second φ pass at the light
     full = g.vertex(q, mi.Point2f(u2.T.copy()), V(wo_b), V(wo_b), mi.Bool(True))
-    assert np.allclose(np.array(full.pdf_bsdf), at_bsdf, rtol=1e-4) and np.allclose(np.array(full.pdf_wo), pdf_s, rtol=1e-4)
+    assert np.allclose(np.array(full.pdf_bsdf), at_bsdf, rtol=rtol) and np.allclose(np.array(full.pdf_wo), pdf_s, rtol=rtol)
 
 
 def test_ema_weights_are_the_ones_used_for_guiding():
@@ -321,7 +328,8 @@ def test_roughness_feature_is_one_minus_exp_of_sqrt_alpha():
 
 
 class FeatureProbe(df.DistributionFactorization):
-    """DF that keeps each query's position and the roughness feature it computed for it."""
+    """DF that keeps each query's position and the roughness feature it computed for it (host path:
+    the tracer hands it only the lanes that need a query, so delta-only lanes never appear)."""
 
     def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None):
         rough = None if query.roughness is None else query.roughness.torch()
@@ -335,7 +343,7 @@ def test_roughness_feature_per_bsdf_kind_through_the_tracer():
     """Diffuse surfaces get 1 - exp(-1), the GGX 0.2 conductor 1 - exp(-sqrt 0.2), principled 0.4
     1 - exp(-0.4), in queries and in the training records (tests/roughness.py's scene)."""
     import roughness
-    g = FeatureProbe(**SMALL)
+    g = FeatureProbe(**SMALL, inference="torch")
     t = Tracer(roughness.scene(), TracerConfig(russian_roulette=False), g)
     assert t.effective()["product_inputs"] is True
     rec = t.render_pass(2, 3, collect=True).records
@@ -354,7 +362,7 @@ def test_without_roughness_inputs_every_lane_is_diffuse():
     """On an all-diffuse scene the tracer sends no query roughness; DF's feature is the diffuse one
     there and in its records, which still carry roughness (1 everywhere)."""
     s, _ = scenes.load("cornell-box", 12, 12)
-    g = FeatureProbe(**SMALL)
+    g = FeatureProbe(**SMALL, inference="torch")
     t = Tracer(s, TracerConfig(russian_roulette=False), g)
     assert t.effective()["product_inputs"] is False
     r = t.render_pass(2, 3, collect=True).records.numpy()

@@ -1,0 +1,315 @@
+"""Render-time evaluation of neural guides inside the tracer's Dr.Jit kernels: the Dr.Jit twins of
+the PyTorch blocks a guide *evaluates* (the dense grid, SH bands 0..3, OneBlob, the triangle wave,
+bias-free ReLU MLPs, the binned 1-D densities and DF's equal-area square), built from weights exported
+from the torch modules.
+
+Why: a host (PyTorch) guide makes the tracer split every bounce into kernels, evaluate the wavefront,
+compact the lanes that need a query, cross to torch and scatter the answers back; on a CPU that
+overhead costs more than the networks' arithmetic. Evaluated here, a guide is traced into the
+tracer's own kernels (so render passes run in the megakernel) and the MLPs run as Dr.Jit cooperative
+vectors (``drjit.nn``), which on the LLVM backend are vectorised across lanes.
+
+The torch modules stay the reference and the training path: every function here computes the same
+formula as its torch twin (named in its docstring) in float32, so pdfs and samples agree to float
+round-off (tested). Values are Python lists of ``mi.Float`` (one per feature or bin), so per-bin
+loops unroll into the kernel; nothing here loops over lanes.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TWO_PI = 2.0 * math.pi
+ONE_MINUS_EPS = 1.0 - 1e-5     # the torch sampler's final clamp of a sampled coordinate
+
+
+def _mi():
+    import drjit as dr
+    import mitsuba as mi
+    return dr, mi
+
+
+# ---- MLPs ------------------------------------------------------------------------------------------
+class JitMLP:
+    """A bias-free ReLU MLP (:func:`methods.blocks.mlp.mlp`) as packed Dr.Jit matrices. The input
+    includes the constant-one padding columns (they play the biases' role)."""
+
+    def __init__(self, sequential):
+        import torch.nn as tnn
+        dr, mi = _mi()
+        import drjit.nn as nn
+        weights = [m.weight.detach().float().cpu().numpy() for m in sequential.modules() if isinstance(m, tnn.Linear)]
+        self.in_dims = weights[0].shape[1]
+        self.out_dims = weights[-1].shape[0]
+        packed = nn.pack(*[mi.TensorXf(np.ascontiguousarray(w)) for w in weights], layout="inference")
+        self.views = list(packed) if isinstance(packed, tuple) else [packed]
+        self.nbytes = int(sum(w.size for w in weights) * 4)
+
+    def __call__(self, inputs: list) -> list:
+        import drjit.nn as nn
+        dr, _ = _mi()
+        if len(inputs) != self.in_dims:
+            raise ValueError(f"MLP expects {self.in_dims} inputs, got {len(inputs)}")
+        h = nn.CoopVec(*inputs)
+        last = len(self.views) - 1
+        for k, A in enumerate(self.views):
+            h = nn.matvec(A, h)
+            if k < last:
+                h = dr.maximum(h, 0.0)
+        return list(h)
+
+
+def ones(like, n: int) -> list:
+    dr, mi = _mi()
+    one = dr.full(mi.Float, 1.0, dr.width(like))
+    return [one] * n
+
+
+# ---- dense grid -------------------------------------------------------------------------------------
+class JitDenseGrid:
+    """Geometry of a :class:`methods.blocks.encodings.DenseGrid` (levels, scales, sizes, wrap) and the
+    lookup; tables are passed to :meth:`interpolate`, so grids of one shape share one lookup."""
+
+    def __init__(self, grid):
+        self.levels, self.features = grid.levels, grid.features
+        self.scales = list(grid.scales)
+        self.resolutions = list(grid.resolutions)
+        self.level_sizes = list(grid.level_sizes)
+        self.level_offsets = list(grid.level_offsets)
+        self.wrap, self.clamp_input = grid.wrap, grid.clamp_input
+        self.wrap_levels = {lvl for lvl, _, _ in grid._wrap_levels}
+
+    @staticmethod
+    def table(grid):
+        """The grid's (entries, features) table as one flat ``mi.Float``."""
+        _, mi = _mi()
+        return mi.Float(np.ascontiguousarray(grid.table.detach().float().cpu().numpy()).reshape(-1))
+
+    def lookup(self, pos: list) -> list:
+        """Per level, the 8 corners' (table row, smoothstep weight), corner c = 4 dx + 2 dy + dz
+        (``DenseGrid.lookup``)."""
+        dr, mi = _mi()
+        if self.clamp_input:
+            pos = [dr.clip(x, 0.0, 1.0) for x in pos]
+        out = []
+        for lvl in range(self.levels):
+            scale, res = self.scales[lvl], self.resolutions[lvl]
+            size, offset = self.level_sizes[lvl], self.level_offsets[lvl]
+            cells, weights = [], []
+            for x in pos:
+                c = x * scale + 0.5
+                cell = dr.floor(c)
+                t = c - cell
+                w1 = t * t * (3.0 - 2.0 * t)
+                cells.append(mi.Int32(cell))
+                weights.append((1.0 - w1, w1))
+            corners = []
+            for dx in (0, 1):
+                for dy in (0, 1):
+                    for dz in (0, 1):
+                        w = weights[0][dx] * weights[1][dy] * weights[2][dz]
+                        if self.wrap:
+                            i = (cells[0] + dx) + (cells[1] + dy) * res + (cells[2] + dz) * (res * res)
+                            if lvl in self.wrap_levels:
+                                i = i % size
+                                i = dr.select(i < 0, i + size, i)
+                        else:
+                            ci = [dr.minimum(dr.maximum(cells[a] + b, 0), res - 1)
+                                  for a, b in ((0, dx), (1, dy), (2, dz))]
+                            i = ci[0] + ci[1] * res + ci[2] * (res * res)
+                        corners.append((mi.UInt32(i + offset), w))
+            out.append(corners)
+        return out
+
+    def interpolate(self, table, lookup: list) -> list:
+        """level-major features sum_c w_c table[row_c] (``DenseGrid.interpolate``)."""
+        dr, mi = _mi()
+        f = self.features
+        vec = {4: mi.Vector4f, 3: mi.Vector3f, 2: mi.Vector2f}.get(f)
+        out = []
+        for corners in lookup:
+            acc = [None] * f
+            for row, w in corners:
+                if vec is not None:
+                    g = dr.gather(vec, table, row)
+                    vals = [g[k] for k in range(f)]
+                else:
+                    vals = [dr.gather(mi.Float, table, row * f + k) for k in range(f)]
+                acc = [w * v if a is None else dr.fma(w, v, a) for a, v in zip(acc, vals)]
+            out.extend(acc)
+        return out
+
+
+# ---- encodings --------------------------------------------------------------------------------------
+def spherical_harmonics_deg4(d) -> list:
+    """16 real SH of bands 0..3 of the unit vector d (``encodings.spherical_harmonics_deg4``)."""
+    from methods.blocks.encodings import _SH_C as c
+    dr, mi = _mi()
+    x, y, z = d[0], d[1], d[2]
+    xx, yy, zz = x * x, y * y, z * z
+    return [dr.full(mi.Float, c["c0"], dr.width(x)),
+            -c["c1"] * y, c["c1"] * z, -c["c1"] * x,
+            c["c2a"] * x * y, -c["c2a"] * y * z, c["c2b"] * (3.0 * zz - 1.0), -c["c2a"] * x * z,
+            c["c2c"] * (xx - yy),
+            c["c3a"] * y * (yy - 3.0 * xx),
+            c["c3b"] * x * y * z, c["c3c"] * y * (1.0 - 5.0 * zz), c["c3d"] * z * (5.0 * zz - 3.0),
+            c["c3c"] * x * (1.0 - 5.0 * zz), c["c3e"] * z * (xx - yy), c["c3a"] * x * (3.0 * yy - xx)]
+
+
+def one_blob(values: list, bins: int = 4) -> list:
+    """OneBlob with the quartic kernel and wrap-around (``encodings.one_blob``), value-major."""
+    dr, _ = _mi()
+    out = []
+    for x in values:
+        x = dr.clip(x, 0.0, 1.0)
+        cdf = []
+        for j in range(-1, bins + 2):
+            z = dr.clip((j / bins - x) * bins, -1.0, 1.0)
+            zz = z * z
+            cdf.append(z * (15.0 / 16.0 + zz * (-5.0 / 8.0 + zz * (3.0 / 16.0))) + 0.5)
+        mass = [b - a for a, b in zip(cdf[:-1], cdf[1:])]      # bins -1..n
+        inner = mass[1:-1]
+        inner[0] = inner[0] + mass[-1]
+        inner[-1] = inner[-1] + mass[0]
+        out.extend(inner)
+    return out
+
+
+def triangle_wave(u, frequencies: int = 12) -> list:
+    """4 |s_j - floor(s_j) - 1/2| - 1 with s_j = u 2^(j-1) + j/4 (``encodings.triangle_wave``)."""
+    dr, _ = _mi()
+    out = []
+    for j in range(frequencies):
+        s = u * (2.0 ** (j - 1)) + 0.25 * j
+        out.append(4.0 * dr.abs(s - dr.floor(s) - 0.5) - 1.0)
+    return out
+
+
+def vertex_aux(n, roughness) -> list:
+    """(θ_n/π, φ_n/(2π), 1 - exp(-sqrt(roughness))) (``encodings.vertex_aux``); roughness None: r = 1."""
+    dr, mi = _mi()
+    theta = dr.acos(dr.clip(n[2], -1.0, 1.0)) * (1.0 / math.pi)
+    phi = dr.atan2(n[1], n[0]) * (1.0 / TWO_PI)
+    phi = dr.select(phi < 0, phi + 1.0, phi)
+    phi = dr.select(phi >= 1.0, 0.0, phi)
+    if roughness is None:
+        r_term = dr.full(mi.Float, 1.0 - math.exp(-1.0), dr.width(theta))
+    else:
+        r_term = 1.0 - dr.exp(-dr.sqrt(dr.maximum(roughness, 0.0)))
+    return [theta, phi, r_term]
+
+
+# ---- DF's equal-area square (theta orientation) --------------------------------------------------------
+def dir_to_square_theta(d):
+    """u = (1 - z)/2, v = atan2(y, x)/(2π) in [0, 1) (``sphere.dir_to_square_theta_torch``)."""
+    dr, _ = _mi()
+    u = (1.0 - dr.clip(d[2], -1.0, 1.0)) * 0.5
+    v = dr.atan2(d[1], d[0]) * (1.0 / TWO_PI)
+    v = dr.select(v < 0, v + 1.0, v)
+    v = dr.select(v >= 1.0, 0.0, v)
+    return u, v
+
+
+def square_to_dir_theta(u, v):
+    dr, mi = _mi()
+    z = 1.0 - 2.0 * u
+    r = 2.0 * dr.sqrt(dr.maximum(u * (1.0 - u), 0.0))
+    s, c = dr.sincos(TWO_PI * v)
+    return mi.Vector3f(r * c, r * s, z)
+
+
+# ---- binned 1-D densities -------------------------------------------------------------------------------
+def bin_densities(logits: list) -> list:
+    """P_i = N softmax(logits)_i (``density1d.bin_densities``). Dr.Jit's LLVM kernels flush
+    subnormal floats to zero, so a value below 2^-126 (a bin, or a product of two bins in a pdf) is
+    0 here where torch keeps a subnormal: no sampler can reach such a bin on either path."""
+    dr, _ = _mi()
+    m = logits[0]
+    for x in logits[1:]:
+        m = dr.maximum(m, x)
+    e = [dr.exp(x - m) for x in logits]
+    total = e[0]
+    for x in e[1:]:
+        total = total + x
+    scale = len(logits) / total
+    return [x * scale for x in e]
+
+
+def _pick(values: list, index):
+    """values[index] per lane (a select chain: the lists are short)."""
+    dr, _ = _mi()
+    out = values[0]
+    for k in range(1, len(values)):
+        out = dr.select(index == k, values[k], out)
+    return out
+
+
+def pdf_1d(P: list, t, mode: str):
+    """Density at t of the binned density P (``density1d.pdf_1d``: nearest or linear between bin
+    centres with flat half bins at both ends)."""
+    dr, mi = _mi()
+    n = len(P)
+    t = dr.clip(t, 0.0, 1.0)
+    if mode == "nearest":
+        return _pick(P, dr.minimum(mi.Int32(t * n), n - 1))
+    s = t * n - 0.5
+    i = dr.floor(s)
+    w = s - i
+    lo = dr.clip(mi.Int32(i), 0, n - 1)
+    hi = dr.clip(mi.Int32(i) + 1, 0, n - 1)
+    p_lo, p_hi = _pick(P, lo), _pick(P, hi)
+    return p_lo + (p_hi - p_lo) * w
+
+
+def _segments(P: list, mode: str):
+    """(start a, width h, end values p_a, p_b, mass) per sampling segment, as Python lists: the N
+    bins (nearest) or N + 1 segments between bin centres with half segments at the ends (linear)."""
+    n = len(P)
+    if mode == "nearest":
+        return [(k / n, 1.0 / n, P[k], P[k], P[k] * (1.0 / n)) for k in range(n)]
+    segs = []
+    for j in range(n + 1):
+        pa, pb = P[max(j - 1, 0)], P[min(j, n - 1)]
+        a = 0.0 if j == 0 else (j - 0.5) / n
+        h = 0.5 / n if j in (0, n) else 1.0 / n
+        segs.append((a, h, pa, pb, (pa + pb) * (0.5 * h)))
+    return segs
+
+
+def sample_1d(P: list, xi, mode: str):
+    """Inverse-CDF sample of the binned density P at xi (``density1d.sample_1d``: the segment by the
+    cumulative masses, then the stable root of p_a x + (p_b - p_a)/(2h) x² = r). Returns (t, pdf(t))."""
+    dr, mi = _mi()
+    segs = _segments(P, mode)
+    cum, acc = [], None
+    for *_, m in segs:
+        acc = m if acc is None else acc + m
+        cum.append(acc)
+    total = cum[-1]
+    below_total = dr.reinterpret_array(mi.Float, dr.reinterpret_array(mi.UInt32, total) - 1)  # nextafter(total, 0)
+    x = dr.minimum(xi * total, below_total)
+    j = mi.Int32(0)
+    for c in cum:
+        j += mi.Int32(c <= x)
+    j = dr.minimum(j, len(segs) - 1)
+    cum_before = dr.zeros(mi.Float, dr.width(x))
+    a = dr.full(mi.Float, segs[0][0], dr.width(x))
+    h = dr.full(mi.Float, segs[0][1], dr.width(x))
+    pa, pb, m = segs[0][2], segs[0][3], segs[0][4]
+    for k in range(1, len(segs)):
+        sel = j == k
+        cum_before = dr.select(sel, cum[k - 1], cum_before)
+        a = dr.select(sel, segs[k][0], a)
+        h = dr.select(sel, segs[k][1], h)
+        pa = dr.select(sel, segs[k][2], pa)
+        pb = dr.select(sel, segs[k][3], pb)
+        m = dr.select(sel, segs[k][4], m)
+    r = dr.maximum(x - cum_before, 0.0)
+    den = pa + dr.sqrt(dr.maximum(pa * pa + 2.0 * (pb - pa) * r / h, 0.0))
+    frac = dr.clip(dr.select(m > 0, r / dr.maximum(m, 1e-30), 0.5), 0.0, 1.0)
+    ok = den > 1e-12
+    x_local = dr.select(ok, 2.0 * r / dr.select(ok, den, 1.0), frac * h)
+    x_local = dr.minimum(dr.maximum(x_local, 0.0), h)
+    t = dr.clip(a + x_local, 0.0, ONE_MINUS_EPS)
+    return t, pdf_1d(P, t, mode)
