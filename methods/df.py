@@ -47,6 +47,9 @@ recommendation:
   reproduces the released code's first-N selection.
 * Non-finite losses or gradients skip the step and are counted, so one bad batch cannot poison the networks.
 * fp32 everywhere (the original trains in fp16 with loss scaling).
+* ``inputs: one-blob`` (not DF's; for the DF supplement's Fig. 4 pair with NIS, ``configs/fig4-pair.yaml``):
+  NIS's one-blob of 32 Gaussian bins of position, wi and normal replaces grid | SH | OneBlob(aux), so
+  both methods see the same encoding; it runs on the torch path.
 Left out: the 1e-5 added to the throughput division (the tracer divides exactly), fp16, the periodic
 v-seam variant, NRC modes other than 0 (``radiance_cache: false``) and 4.
 """
@@ -67,6 +70,7 @@ from methods.blocks.torch_guide import TorchGuide, tensor_bytes, training_bytes
 
 INTERPOLATIONS = ("linear", "nearest")
 INFERENCE = ("auto", "jit", "torch")
+INPUTS = ("df", "one-blob")
 POSITION_ENCODINGS = ("dense_grid",)
 SUBSETS = ("random", "prefix")
 
@@ -80,6 +84,8 @@ class DFConfig(GuideConfig):
     n_theta: int = 16                   # bins of the marginal over u
     n_phi: int = 32                     # bins of the conditional over v
     position_encoding: str = "dense_grid"
+    inputs: str = "df"                  # df (grid | SH | OneBlob(aux)) | one-blob (NIS's, for the Fig. 4 pair)
+    blob_bins: int = 32                 # Gaussian bins per context scalar with inputs: one-blob
     grid_levels: int = 8
     grid_features: int = 4
     grid_base_resolution: int = 8
@@ -110,6 +116,11 @@ class DFConfig(GuideConfig):
         if self.position_encoding not in POSITION_ENCODINGS:
             raise ConfigError(f"position_encoding must be one of {', '.join(POSITION_ENCODINGS)}, "
                               f"got '{self.position_encoding}'")
+        if self.inputs not in INPUTS:
+            raise ConfigError(f"inputs must be one of {', '.join(INPUTS)}, got '{self.inputs}'")
+        if self.inputs != "df" and self.inference == "jit":
+            raise ConfigError("inference 'jit' needs inputs 'df' (the Dr.Jit path has no one-blob context); "
+                              "use inference: torch or auto")
         if self.inference not in INFERENCE:
             raise ConfigError(f"inference must be one of {', '.join(INFERENCE)}, got '{self.inference}'")
         if self.training_subset not in SUBSETS:
@@ -127,7 +138,7 @@ class DFConfig(GuideConfig):
             raise ConfigError(f"bsdf_fraction must be in (0, 1), got {self.bsdf_fraction}")
         for key in ("grid_levels", "grid_features", "grid_base_resolution", "width", "hidden_layers", "batch",
                     "min_batch", "steps_per_frame", "nrc_batch_cap", "nrc_min_batch", "nrc_steps_per_frame",
-                    "reference_pixels", "max_train_depth"):
+                    "reference_pixels", "max_train_depth", "blob_bins"):
             if int(getattr(self, key)) < 1:
                 raise ConfigError(f"{key} must be >= 1, got {getattr(self, key)}")
 
@@ -248,7 +259,8 @@ class DistributionFactorization(TorchGuide):
         self.trainer = df_core.DFTrainer(
             mode=c.interpolation, lr=c.lr, l2=c.l2, ema_decay=c.ema_decay, n_theta=c.n_theta, n_phi=c.n_phi,
             grid_levels=c.grid_levels, grid_features=c.grid_features, grid_base_resolution=c.grid_base_resolution,
-            grid_per_level_scale=c.grid_per_level_scale, width=c.width, hidden_layers=c.hidden_layers)
+            grid_per_level_scale=c.grid_per_level_scale, width=c.width, hidden_layers=c.hidden_layers,
+            inputs=c.inputs, blob_bins=c.blob_bins)
         self.nrc = (df_core.NRCTrainer(lr=c.nrc_lr, l2=c.l2, ema_decay=c.nrc_ema_decay)
                     if c.radiance_cache else None)
         self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it
@@ -259,7 +271,7 @@ class DistributionFactorization(TorchGuide):
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         # Render-time evaluation: in the tracer's Dr.Jit kernels (JitDF) by default, or as host torch
         # batches (the reference path; auto picks it under a CUDA variant, where torch runs on the GPU).
-        self.inference_path = self._resolve_inference(c.inference)
+        self.inference_path = self._resolve_inference(c.inference) if c.inputs == "df" else "torch"
         self.host = self.inference_path == "torch"
         self.compact_queries = not self.host   # measured: 0.53 s against 0.75 s in the megakernel (door, 4 spp)
         self.jit = None

@@ -46,13 +46,14 @@ import torch.nn as nn
 from methods.blocks.color import REC601_LUMA, luminance
 from methods.blocks.density1d import MODES, bin_densities, check_mode, pdf_1d, sample_1d  # noqa: F401
 from methods.blocks.encodings import (DenseGrid, aux_features, frequency_encoding, vertex_aux, one_blob,  # noqa: F401
-                                     spherical_harmonics_deg4, triangle_wave)
+                                     one_blob_gaussian, spherical_harmonics_deg4, triangle_wave)
 from methods.blocks.mlp import first_layer, matrices, mlp, ones, pad16
 from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch, square_to_dir_theta_torch
 from methods.blocks.torch_guide import milliseconds_per_call as ms
 from methods.blocks.training import EMA, MaskedAdam, Trainer  # noqa: F401
 
 TWO_PI = 2.0 * math.pi
+INPUTS = ("df", "one-blob")
 
 
 # ==== networks ============================================================================================
@@ -62,23 +63,36 @@ class DFNetwork(nn.Module):
     vector towards the previous vertex, ``aux`` (B, 3) = (theta_n/pi, phi_n/(2 pi), 1 - exp(-r)).
 
     θ input: grid 32 | SH 16 | OneBlob(aux) 12 | ones 4 = 64.
-    φ input: grid 32 | SH 16 | OneBlob(aux) 12 | triangle(u_cond) 12 | ones 8 = 80."""
+    φ input: grid 32 | SH 16 | OneBlob(aux) 12 | triangle(u_cond) 12 | ones 8 = 80.
+
+    ``inputs="one-blob"`` (not DF's: the DF supplement's Fig. 4 comparison with NIS) replaces grid, SH and
+    OneBlob(aux) by NIS's encoding: a one-blob of ``blob_bins`` Gaussian bins of the 7 context scalars
+    (position, wi and the shading normal on NIS's square u = (φ/2π, (1 - z)/2)); θ input 7k | ones 16,
+    φ input 7k | triangle 12 | ones to a multiple of 16 (at least one column of ones: the bias)."""
 
     def __init__(self, n_theta: int = 16, n_phi: int = 32, grid_levels: int = 8, grid_features: int = 4,
                  grid_base_resolution: int = 8, grid_per_level_scale: float = 1.405, width: int = 64,
                  hidden_layers: int = 3, oneblob_bins: int = 4, triangle_frequencies: int = 12,
-                 grid_init: float = 1e-4, grid_wrap: bool = True):
+                 grid_init: float = 1e-4, grid_wrap: bool = True, inputs: str = "df", blob_bins: int = 32):
         super().__init__()
+        if inputs not in INPUTS:
+            raise ValueError(f"inputs must be one of {INPUTS}, got {inputs!r}")
         self.n_theta, self.n_phi = n_theta, n_phi
         self.oneblob_bins, self.triangle_frequencies = oneblob_bins, triangle_frequencies
-        grid = dict(levels=grid_levels, features=grid_features, base_resolution=grid_base_resolution,
-                    per_level_scale=grid_per_level_scale, init=grid_init, wrap=grid_wrap)
-        self.theta_grid = DenseGrid(**grid)
-        self.phi_grid = DenseGrid(**grid)
-        shared = self.theta_grid.n_output_dims + 16 + 3 * oneblob_bins
+        self.inputs, self.blob_bins = inputs, blob_bins
+        if inputs == "df":
+            grid = dict(levels=grid_levels, features=grid_features, base_resolution=grid_base_resolution,
+                        per_level_scale=grid_per_level_scale, init=grid_init, wrap=grid_wrap)
+            self.theta_grid = DenseGrid(**grid)
+            self.phi_grid = DenseGrid(**grid)
+            shared = self.theta_grid.n_output_dims + 16 + 3 * oneblob_bins
+        else:
+            self.theta_grid = self.phi_grid = None
+            shared = 7 * blob_bins
         self.n_phi_features = shared
-        self.theta_pad = pad16(shared)
-        self.phi_pad = pad16(shared + triangle_frequencies)
+        bias_pad = lambda n: pad16(n) or (16 if inputs == "one-blob" else 0)  # noqa: E731
+        self.theta_pad = bias_pad(shared)
+        self.phi_pad = bias_pad(shared + triangle_frequencies)
         self.theta_in = shared + self.theta_pad
         self.phi_in = shared + triangle_frequencies + self.phi_pad
         self.theta_mlp = mlp(self.theta_in, width, hidden_layers, n_theta)
@@ -87,18 +101,29 @@ class DFNetwork(nn.Module):
     # -- parameter groups for the optimizers --
     def theta_parameters(self) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
         """(MLP matrices, grid tables) of the θ-net."""
-        return matrices(self.theta_mlp), [self.theta_grid.table]
+        return matrices(self.theta_mlp), [] if self.theta_grid is None else [self.theta_grid.table]
 
     def phi_parameters(self) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
-        return matrices(self.phi_mlp), [self.phi_grid.table]
+        return matrices(self.phi_mlp), [] if self.phi_grid is None else [self.phi_grid.table]
 
     # -- encodings --
     def _direction_aux(self, wi, aux):
         return spherical_harmonics_deg4(wi), one_blob(aux, self.oneblob_bins)
 
+    def _context_blob(self, pos, wi, aux) -> torch.Tensor:
+        """inputs="one-blob": NIS's one-blob of position, wi and n on its square; n's square
+        coordinates come back from aux = (θ_n/π, φ_n/(2π), ·) as ((1 - cos θ_n)/2, φ_n/(2π))."""
+        u_wi, v_wi = dir_to_square_theta_torch(wi)
+        u_n = 0.5 * (1.0 - torch.cos(math.pi * aux[:, 0]))
+        scalars = torch.stack([pos[:, 0], pos[:, 1], pos[:, 2], v_wi, u_wi, aux[:, 1], u_n], dim=1)
+        return one_blob_gaussian(scalars.clamp(0.0, 1.0), self.blob_bins)
+
     def _grid_and_features(self, pos, wi, aux) -> tuple[torch.Tensor, torch.Tensor]:
         """(θ grid features (B, 32), φ features (B, 60) = φ grid | SH | OneBlob). The grid lookup geometry,
-        SH and OneBlob are computed once for both nets."""
+        SH and OneBlob are computed once for both nets. inputs="one-blob": (empty, the context one-blob)."""
+        if self.theta_grid is None:
+            ctx = self._context_blob(pos, wi, aux)
+            return ctx[:, :0], ctx
         pos, wi, aux = pos.contiguous(), wi.contiguous(), aux.contiguous()
         index, weight = self.theta_grid.lookup(pos)
         sh, ob = self._direction_aux(wi, aux)
@@ -108,7 +133,7 @@ class DFNetwork(nn.Module):
     def encode(self, pos, wi, aux) -> tuple[torch.Tensor, torch.Tensor]:
         """(θ-net input (B, 64), φ features (B, 60)), materialised (the fast paths never build the former)."""
         g_theta, feat = self._grid_and_features(pos, wi, aux)
-        n_grid = self.theta_grid.n_output_dims
+        n_grid = g_theta.shape[1]
         theta_in = torch.cat([g_theta, feat[:, n_grid:], ones(feat.shape[0], self.theta_pad, feat)], dim=1)
         return theta_in, feat
 
@@ -121,11 +146,13 @@ class DFNetwork(nn.Module):
 
     # -- public evaluation API --
     def _theta_mlp_from_parts(self, g_theta, feat):
-        n_grid = self.theta_grid.n_output_dims
+        n_grid = g_theta.shape[1]
         h = first_layer(self.theta_mlp[0], [g_theta, feat[:, n_grid:]], self.theta_pad)
         return self.theta_mlp[1:](h)
 
     def theta_logits(self, pos, wi, aux) -> torch.Tensor:
+        if self.theta_grid is None:
+            return self._theta_mlp_from_parts(*self._grid_and_features(pos, wi, aux))
         pos, wi, aux = pos.contiguous(), wi.contiguous(), aux.contiguous()
         sh, ob = self._direction_aux(wi, aux)
         h = first_layer(self.theta_mlp[0], [self.theta_grid(pos), sh, ob], self.theta_pad)
@@ -133,6 +160,8 @@ class DFNetwork(nn.Module):
 
     def phi_features(self, pos, wi, aux) -> torch.Tensor:
         """The φ-net input without the u_cond part (grid | SH | OneBlob), reusable for several u_cond."""
+        if self.phi_grid is None:
+            return self._context_blob(pos, wi, aux)
         pos, wi, aux = pos.contiguous(), wi.contiguous(), aux.contiguous()
         sh, ob = self._direction_aux(wi, aux)
         return torch.cat([self.phi_grid(pos), sh, ob], dim=1)
@@ -197,8 +226,9 @@ class DFTrainer(Trainer):
                  eps: float = 1e-15, l2: float = 1e-6, ema_decay: float = 0.95, **network_kwargs):
         self.mode = check_mode(mode)
         net = DFNetwork(**network_kwargs)
-        optimizers = [MaskedAdam([{"params": mats, "l2": l2, "masked": False},
-                                  {"params": grids, "l2": 0.0, "masked": True}], lr=lr, betas=betas, eps=eps)
+        optimizers = [MaskedAdam([{"params": mats, "l2": l2, "masked": False}]
+                                 + ([{"params": grids, "l2": 0.0, "masked": True}] if grids else []),
+                                 lr=lr, betas=betas, eps=eps)
                       for mats, grids in (net.theta_parameters(), net.phi_parameters())]
         super().__init__(net, ema_decay, optimizers)
 

@@ -69,9 +69,17 @@ def test_variants_and_bad_options_fail_naming_the_key():
     assert methods.create("df-l").config.interpolation == "linear" and methods.create("df-l").nrc is not None
     assert methods.create("df-l-nc").nrc is None
     for key, value in (("n_theta", 1), ("n_phi", 0), ("interpolation", "cubic"), ("position_encoding", "hash"),
-                       ("lr", 0.0), ("nrc_lr", -1.0), ("bsdf_fraction", 1.0), ("training_subset", "first")):
+                       ("lr", 0.0), ("nrc_lr", -1.0), ("bsdf_fraction", 1.0), ("training_subset", "first"),
+                       ("inference", "cuda"), ("inputs", "grid"), ("blob_bins", 0)):
         with pytest.raises(ConfigError, match=key):
             df.DistributionFactorization(**{key: value})
+    with pytest.raises(ConfigError, match="inference 'jit' needs inputs 'df'"):
+        df.DistributionFactorization(inputs="one-blob", inference="jit")
+    blob = df.DistributionFactorization(inputs="one-blob")      # auto: the torch path, which has the encoding
+    assert blob.host and blob.inference_path == "torch"
+    net = blob.trainer.net
+    assert net.theta_in == 7 * 32 + 16 and net.phi_in == 7 * 32 + 12 + 4 and net.theta_grid is None
+    assert len(blob.trainer.optimizers[0].param_groups) == 1    # no grid table, so no masked group
 
 
 def test_missing_torch_is_one_clear_line():
@@ -143,9 +151,11 @@ def test_fresh_guide_is_uniform():
     assert np.allclose(pdf, 1 / (4 * math.pi), rtol=1e-6)
 
 
-@pytest.mark.parametrize("interpolation", ["linear", "nearest"])
-def test_trained_guide_pdf_integrates_to_one_and_matches_its_sampler(interpolation):
-    s, t, g = trained(interpolation=interpolation)
+@pytest.mark.parametrize("interpolation,inputs", [("linear", "df"), ("nearest", "df"), ("linear", "one-blob")])
+def test_trained_guide_pdf_integrates_to_one_and_matches_its_sampler(interpolation, inputs):
+    """inputs 'one-blob' is the Fig. 4 pair's DF (NIS's one-blob context instead of grid | SH | OneBlob)."""
+    s, t, g = trained(interpolation=interpolation, inputs=inputs)
+    assert (g.trainer.net.theta_grid is None) == (inputs == "one-blob")
     assert g.stats["df_steps"] > 0
     d, nu, nv = square_grid()
     for i, (p, n, wi) in enumerate(zip(*queries(3, seed=1))):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from harness import config, regress, report, runner, scenes
+import methods
 from harness.backend import UserError
 
 
@@ -34,6 +35,18 @@ def write(tmp_path, text, name="c.yaml"):
 
 
 # ---- configs and bad input ---------------------------------------------------------------------------
+def test_every_shipped_config_loads():
+    """Each YAML in configs/ (but the thresholds file) parses, validates and names methods that construct."""
+    names = sorted(f for f in os.listdir(os.path.join(ROOT, "configs"))
+                   if f.endswith(".yaml") and f != "ci-thresholds.yaml")
+    assert "fig4-pair.yaml" in names and "door.yaml" in names
+    for name in names:
+        exp = config.load(os.path.join(ROOT, "configs", name))
+        assert exp.methods, name
+        for m in exp.methods:
+            guide = methods.create(m.method, config.method_overrides(m, exp.method_defaults))
+            assert guide.config is not None, (name, m.label)
+
 @pytest.mark.parametrize("edit,needle", [
     ("runz: 3\n", "unknown key 'runz' in c.yaml; did you mean 'runs'?"),
     ("methods: [ptt]\n", "unknown method 'ptt'"),
