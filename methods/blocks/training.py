@@ -23,6 +23,10 @@ class MaskedAdam(torch.optim.Optimizer):
     * :meth:`step` returns False, changes nothing and increments ``skipped_nonfinite`` if any gradient is
       non-finite."""
 
+    #: masked groups take the sparse path (gather, update and scatter the touched rows) when fewer
+    #: than this share of rows is touched, else the dense masked update
+    SPARSE_BELOW = 0.25
+
     def __init__(self, params, lr: float = 3e-2, betas: tuple[float, float] = (0.9, 0.99), eps: float = 1e-15,
                  l2: float = 0.0, masked: bool = False):
         super().__init__(params, dict(lr=lr, betas=betas, eps=eps, l2=l2, masked=masked))
@@ -92,7 +96,7 @@ class MaskedAdam(torch.optim.Optimizer):
             return
         table = self._lr_table(state, lr, b1, b2, p.dtype, p.device)
         shape = (-1,) + (1,) * (p.dim() - 1)
-        if n_touched * 4 < p.shape[0]:          # sparse: gather, update and scatter the touched rows only
+        if n_touched < self.SPARSE_BELOW * p.shape[0]:   # sparse: gather, update, scatter the touched rows only
             rows = touched.nonzero().squeeze(1)
             g_r = g.index_select(0, rows)
             t = steps.index_select(0, rows) + 1
