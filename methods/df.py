@@ -271,24 +271,10 @@ class DistributionFactorization(TorchGuide):
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         # Render-time evaluation: in the tracer's Dr.Jit kernels (JitDF) by default, or as host torch
         # batches (the reference path; auto picks it under a CUDA variant, where torch runs on the GPU).
-        self.inference_path = self._resolve_inference(c.inference) if c.inputs == "df" else "torch"
-        self.host = self.inference_path == "torch"
-        self.compact_queries = not self.host   # measured: 0.53 s against 0.75 s in the megakernel (door, 4 spp)
-        self.jit = None
+        self.use_inference(c.inference if c.inputs == "df" else "torch")
 
-    @staticmethod
-    def _resolve_inference(choice: str) -> str:
-        if choice != "auto":
-            return choice
-        import mitsuba as mi
-        variant = mi.variant() or ""
-        return "torch" if variant.startswith("cuda") else "jit"
-
-    def _jit_net(self) -> JitDF:
-        """The Dr.Jit export of the current EMA weights (built once per weight change)."""
-        if self.jit is None:
-            self.jit = JitDF(self.inference, self.box, self.config.interpolation)
-        return self.jit
+    def build_jit(self) -> JitDF:
+        return JitDF(self.inference, self.box, self.config.interpolation)
 
     # ---- setup ---------------------------------------------------------------------------------------
     @property
@@ -301,9 +287,7 @@ class DistributionFactorization(TorchGuide):
     def prepare(self, scene, analysis=None) -> None:
         super().prepare(scene, analysis)
         self.inference = self.trainer.ema.module
-        self.jit = None
-        if not self.host:
-            self._jit_net()   # built here, outside the tracer's symbolic loop
+        self.refresh_jit()
 
     # ---- inputs -----------------------------------------------------------------------------
     def _aux(self, n, roughness):
@@ -316,7 +300,7 @@ class DistributionFactorization(TorchGuide):
         torch, core, mode = self.torch, self.core, self.config.interpolation
         m = dr.width(u2)
         if not self.host:
-            wo, pdf_wo, pdf_bsdf, pdf_nee = self._jit_net().vertex(query, u2, wo_bsdf, wo_nee, pick)
+            wo, pdf_wo, pdf_bsdf, pdf_nee = self.jit_net().vertex(query, u2, wo_bsdf, wo_nee, pick)
             return GuideVertex(alpha=dr.full(mi.Float, self.fixed_bsdf_fraction, m), wo=wo, pdf_wo=pdf_wo,
                                pdf_bsdf=pdf_bsdf, pdf_nee=pdf_nee)
         with torch.inference_mode():
@@ -344,7 +328,7 @@ class DistributionFactorization(TorchGuide):
     def sample(self, query, u2, active):
         import mitsuba as mi
         if not self.host:
-            return self._jit_net().sample(query, u2)
+            return self.jit_net().sample(query, u2)
         with self.torch.inference_mode():
             wo, pdf, _, _ = self.core.guide_sample(self.inference, *self._query_inputs(query),
                                                    u2.x.torch().to(self.device), u2.y.torch().to(self.device),
@@ -354,7 +338,7 @@ class DistributionFactorization(TorchGuide):
 
     def pdf(self, query, wo, active):
         if not self.host:
-            return self._jit_net().pdf(query, wo)
+            return self.jit_net().pdf(query, wo)
         with self.torch.inference_mode():
             q = self.core.guide_pdf(self.inference, *self._query_inputs(query), self._vec(wo), self.config.interpolation)
         return self._to_mi(q)
@@ -399,9 +383,7 @@ class DistributionFactorization(TorchGuide):
         else:
             F = (batch["bsdf_cos"] * batch["Li"]).mean(dim=1)
         self._df_steps(batch, F, spp)
-        self.jit = None
-        if not self.host:
-            self._jit_net()   # the next pass renders with the new EMA weights
+        self.refresh_jit()   # the next pass renders with the new EMA weights
         return UpdateResult(rejected=rejected, cache_train_seconds=self.timing["cache_train_seconds"],
                             cache_query_seconds=self.timing["cache_query_seconds"],
                             stats={"loss": self.last_loss, "df_steps": self.stats["df_steps"]})

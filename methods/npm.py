@@ -17,7 +17,10 @@ lobes over world directions; the guide samples that mixture in a one-sample mixt
   transmission lobe. The same product mixture gives the sample's pdf, the pdf at the BSDF direction
   and at the NEE direction (MIS with the mixture pdf), from one network pass per vertex. A vertex is
   guided only where its BSDF has **no delta lobe at all** (NPM never guides smooth-coated plastic;
-  stricter than PPG and DF): there alpha is 1 and the guide pdfs are 0.
+  stricter than PPG and DF): there alpha is 1 and the guide pdfs are 0. Evaluated on the compacted
+  live lanes inside the tracer's Dr.Jit kernels by default (``inference: jit``, :class:`JitNPM`, the EMA
+  weights exported after every training pass) or as host torch batches (``inference: torch``, the
+  reference; ``auto`` picks it under a CUDA variant).
 * **Training** (every training pass, vertices 0..5): per record the one-sample incident radiance
   L = acc/β (per channel, 0 where β <= 1e-5), the BSDF value without the cosine f = (f·cos)/|n·wo|
   (0 below |cos| 1e-6), the MIS-aware factor m = (1 - alpha)·q_g(wo)/p with q_g the render-time guide
@@ -68,6 +71,7 @@ from methods.blocks.training import MaskedAdam, Trainer
 
 PRESETS = {"practical": 0.5, "df-protocol": 0.3, "npm-code": 0.5}   # preset -> BSDF fraction alpha
 ACTIVATIONS = ("exp", "exp-clamp")   # straight-through clamped exp (the code) | plain clamp (ablation)
+INFERENCE = ("auto", "jit", "torch")
 SUBSETS = ("random", "prefix")
 
 
@@ -96,6 +100,7 @@ class NPMConfig(GuideConfig):
     reference_pixels: int = 921600       # 1280x720: the batch constants' resolution (scaled)
     max_train_depth: int = 6             # records at vertices 0..5 train
     training_subset: str = "random"      # random | prefix (first records in buffer order)
+    inference: str = "auto"              # jit (in the tracer's kernels) | torch (host batches) | auto: jit on LLVM
     seed: int = 0
 
     def __post_init__(self):
@@ -109,6 +114,8 @@ class NPMConfig(GuideConfig):
             raise ConfigError(f"activation must be one of {', '.join(ACTIVATIONS)}, got '{self.activation}'")
         if self.training_subset not in SUBSETS:
             raise ConfigError(f"training_subset must be one of {', '.join(SUBSETS)}, got '{self.training_subset}'")
+        if self.inference not in INFERENCE:
+            raise ConfigError(f"inference must be one of {', '.join(INFERENCE)}, got '{self.inference}'")
         for key in ("lr", "grad_clamp"):
             if not float(getattr(self, key)) > 0:
                 raise ConfigError(f"{key} must be > 0, got {getattr(self, key)}")
@@ -181,6 +188,59 @@ def npm_loss(q, F, p):
     return torch.mean(-(F / (p + 1e-5)) * torch.log(q + 1e-5))
 
 
+class JitNPM:
+    """The EMA :class:`NPMNetwork` exported for evaluation inside the tracer's Dr.Jit kernels
+    (:mod:`methods.blocks.jit_nn`): the same inputs, MLP, output parameterisation, cosine product,
+    sampler and mixture pdfs as the torch render path, per lane. Rebuilt after every training pass."""
+
+    def __init__(self, net, box, config):
+        from methods.blocks import jit_nn
+        self.jn, self.c = jit_nn, config
+        self.grid = jit_nn.JitDenseGrid(net.grid)
+        self.table = jit_nn.JitDenseGrid.table(net.grid)
+        self.mlp = jit_nn.JitMLP(net.mlp)
+        self.oneblob_bins = net.oneblob_bins
+        centre, extent = (x.detach().cpu().numpy().astype(float) for x in box)
+        self.centre, self.extent = [float(c) for c in centre], [float(e) for e in extent]
+        self.nbytes = int(4 * net.grid.table.numel()) + self.mlp.nbytes
+
+    def lanes(self, query):
+        """(guided, reflective) masks from the BSDF flags, as ``NeuralParametricMixtures._lanes``."""
+        import drjit as dr
+        if query.flags is None:
+            yes = dr.full(mi.Bool, True, dr.width(query.p))
+            return yes, yes
+        delta = (query.flags & int(mi.BSDFFlags.Delta)) != 0
+        reflective = (query.flags & int(mi.BSDFFlags.Transmission)) == 0
+        return (~delta if self.c.guide_transmissive else ~delta & reflective), reflective
+
+    def mixture(self, query, reflective):
+        """(weights, μ, κ) lists of the render-time mixture (cosine product on reflective lanes)."""
+        import drjit as dr
+        jn = self.jn
+        pos = [0.5 + (query.p[k] - self.centre[k]) / self.extent[k] for k in range(3)]
+        features = (self.grid.interpolate(self.table, self.grid.lookup(pos)) + jn.spherical_harmonics_deg2(query.wi)
+                    + jn.one_blob(jn.vertex_aux(query.n, query.roughness), self.oneblob_bins))
+        w, mu, kappa = jn.vmf_mixture_from_raw(self.mlp(features))
+        if not self.c.cosine_aware:
+            return w, mu, kappa
+        w_c, mu_c, kappa_c = jn.vmf_cosine_product(w, mu, kappa, query.n, query.wi, vmf.COSINE_KAPPA)
+        pick = lambda a, b: [dr.select(reflective, x, y) for x, y in zip(a, b)]  # noqa: E731
+        return pick(w_c, w), pick(mu_c, mu), pick(kappa_c, kappa)
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee):
+        import drjit as dr
+        jn = self.jn
+        guided, reflective = self.lanes(query)
+        w, mu, kappa = self.mixture(query, reflective)
+        wo, pdf_wo = jn.vmf_sample_mixture_2d(w, mu, kappa, u2.x, u2.y)
+        pdf_b = dr.exp(jn.vmf_mixture_log_pdf(wo_bsdf, w, mu, kappa))
+        pdf_n = dr.exp(jn.vmf_mixture_log_pdf(wo_nee, w, mu, kappa))
+        alpha = dr.select(guided, float(self.c.bsdf_fraction), 1.0)
+        return GuideVertex(alpha=alpha, wo=wo, pdf_wo=dr.select(guided, pdf_wo, 0.0),
+                           pdf_bsdf=dr.select(guided, pdf_b, 0.0), pdf_nee=dr.select(guided, pdf_n, 0.0))
+
+
 class NeuralParametricMixtures(TorchGuide):
     Config = NPMConfig
     name = "npm"
@@ -202,6 +262,10 @@ class NeuralParametricMixtures(TorchGuide):
         self.stats = {"passes": 0, "steps": 0, "records": 0, "samples": 0, "dropped_nonfinite": 0,
                       "skipped_nonfinite_steps": 0, "skipped_passes": 0, "zero_target_records": 0}
         self.last_loss = math.nan
+        self.use_inference(c.inference)   # in the tracer's kernels (default on LLVM) or host torch batches
+
+    def build_jit(self) -> JitNPM:
+        return JitNPM(self.inference, self.box, self.config)
 
     def modules(self) -> list:
         return [m for m in (self.trainer.net, self.trainer.ema.module) if m is not None]
@@ -209,6 +273,7 @@ class NeuralParametricMixtures(TorchGuide):
     def prepare(self, scene, analysis=None) -> None:
         super().prepare(scene, analysis)
         self.inference = self.trainer.ema.module
+        self.refresh_jit()
 
     # ---- the render-time mixture -----------------------------------------------------------------------
     def _lanes(self, query):
@@ -242,6 +307,8 @@ class NeuralParametricMixtures(TorchGuide):
     def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
         """One network pass per lane answers everything: the sample, its pdf, the pdf at the BSDF
         direction and at the light direction (``pick`` is not needed)."""
+        if not self.host:
+            return self.jit_net().vertex(query, u2, wo_bsdf, wo_nee)
         torch = self.torch
         with torch.inference_mode():
             pos, wi, aux, n, guided, reflective = self._lanes(query)
@@ -258,12 +325,21 @@ class NeuralParametricMixtures(TorchGuide):
                            pdf_nee=f(pdf_n))
 
     def bsdf_fraction(self, query, active):
+        if not self.host:
+            import drjit as dr
+            return dr.select(self.jit_net().lanes(query)[0], float(self.config.bsdf_fraction), 1.0)
         with self.torch.inference_mode():
             guided = self._lanes(query)[4]
             alpha = self.torch.where(guided, float(self.config.bsdf_fraction), 1.0)
         return self._to_mi(alpha)
 
     def sample(self, query, u2, active):
+        if not self.host:
+            import drjit as dr
+            jit = self.jit_net()
+            guided, reflective = jit.lanes(query)
+            wo, pdf = jit.jn.vmf_sample_mixture_2d(*jit.mixture(query, reflective), u2.x, u2.y)
+            return wo, dr.select(guided, pdf, 0.0)
         with self.torch.inference_mode():
             pos, wi, aux, n, guided, reflective = self._lanes(query)
             w, mu, kappa = self._render_mixture(pos, wi, aux, n, reflective)
@@ -271,6 +347,12 @@ class NeuralParametricMixtures(TorchGuide):
         return self._to_mi_vec(wo), self._to_mi(self.torch.where(guided, pdf, 0.0))
 
     def pdf(self, query, wo, active):
+        if not self.host:
+            import drjit as dr
+            jit = self.jit_net()
+            guided, reflective = jit.lanes(query)
+            q = dr.exp(jit.jn.vmf_mixture_log_pdf(wo, *jit.mixture(query, reflective)))
+            return dr.select(guided, q, 0.0)
         with self.torch.inference_mode():
             pos, wi, aux, n, guided, reflective = self._lanes(query)
             q = self.torch.exp(vmf.mixture_log_pdf(self._vec(wo), *self._render_mixture(pos, wi, aux, n, reflective)))
@@ -319,6 +401,7 @@ class NeuralParametricMixtures(TorchGuide):
                     self.stats["skipped_nonfinite_steps"] += 1
                 else:
                     self.last_loss = float(out["loss"])
+        self.refresh_jit()   # the next pass renders with the new EMA weights
         return UpdateResult(rejected=rejected, stats={"loss": self.last_loss, "steps": self.stats["steps"]})
 
     def _select(self, records):
@@ -354,7 +437,8 @@ class NeuralParametricMixtures(TorchGuide):
         return time_ops(batch_sizes=batch_sizes, repeats=repeats, lobes=self.config.lobes)
 
     def memory(self) -> dict:
-        return {"method_inference": tensor_bytes(self.trainer.ema.module.parameters()),
+        jit = 0 if self.jit is None else self.jit.nbytes   # the Dr.Jit copy the kernels read
+        return {"method_inference": tensor_bytes(self.trainer.ema.module.parameters()) + jit,
                 "method_training": training_bytes(self.trainer.net, self.trainer.optimizers), "cache": 0}
 
 

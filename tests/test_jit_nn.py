@@ -145,9 +145,9 @@ def test_jit_guide_follows_the_weights_it_was_trained_to():
     s, _ = scenes.load("cornell-box", 16, 16)
     g = methods.create("df-l", {"grid_levels": 4})
     t = Tracer(s, TracerConfig(), g)
-    before = g._jit_net()
+    before = g.jit_net()
     g.update(t.render_pass(4, 3, collect=True).records)
-    after = g._jit_net()
+    after = g.jit_net()
     assert after is not before
     fresh = methods.create("df-l", {"grid_levels": 4})
     fresh.prepare(s)
@@ -163,3 +163,60 @@ def test_jit_guide_follows_the_weights_it_was_trained_to():
     assert np.allclose(np.array(fresh.pdf(q, V, True)), np.array(g.pdf(q, V, True)), rtol=1e-6)
     assert np.allclose(np.array(g.pdf(q, V, True)), g.pdf_np(np.repeat(p, 256, 0), np.repeat(nrm, 256, 0),
                                                           np.repeat(nrm, 256, 0), d), rtol=2e-3)
+
+
+def test_npm_in_kernel_vertex_matches_the_torch_path():
+    """NPM's Dr.Jit path (grid, SH, OneBlob, MLP, output activations, cosine product, 2-D mixture
+    sampler, mixture pdfs, delta and transmission lanes) against its torch path on random weights."""
+    g = methods.create("npm")
+    assert not g.host and g.compact_queries
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for prm in g.inference.parameters():
+            prm.normal_(0.0, 0.2)
+    g.jit = None
+    h = methods.create("npm", {"inference": "torch"})
+    h.inference.load_state_dict(g.inference.state_dict())
+    h.box = g.box
+    rng = np.random.default_rng(0)
+    n_lanes = 20000
+
+    def unit():
+        a = rng.normal(size=(n_lanes, 3))
+        return (a / np.linalg.norm(a, axis=1, keepdims=True)).astype(np.float32)
+
+    V = lambda a: mi.Vector3f(np.ascontiguousarray(a.T))  # noqa: E731
+    kinds = [mi.BSDFFlags.DiffuseReflection, mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.GlossyTransmission,
+             mi.BSDFFlags.DeltaReflection | mi.BSDFFlags.DiffuseReflection]
+    flags = rng.choice([int(k) for k in kinds], n_lanes).astype(np.uint32)
+    from methods.base import Query
+    q = Query(p=V(rng.random((n_lanes, 3)).astype(np.float32)), n=V(unit()), wi=V(unit()),
+              roughness=mi.Float(rng.random(n_lanes).astype(np.float32)), flags=mi.UInt32(flags))
+    u2 = mi.Point2f(rng.random((2, n_lanes)).astype(np.float32))
+    wo_b, wo_n = V(unit()), V(unit())
+    a, b = g.vertex(q, u2, wo_b, wo_n, True), h.vertex(q, u2, wo_b, wo_n, True)
+    assert np.array_equal(np.array(a.alpha), np.array(b.alpha))
+    assert (np.array(a.alpha) == 1).any() and (np.array(a.alpha) < 1).any()
+    for name in ("pdf_wo", "pdf_bsdf", "pdf_nee"):
+        x, y = np.array(getattr(a, name)), np.array(getattr(b, name))
+        assert np.array_equal(x == 0, y == 0), name
+        close = np.isclose(x, y, rtol=1e-3, atol=0)
+        assert close.mean() > 0.998, (name, close.mean())
+    err = np.abs(np.array(a.wo) - np.array(b.wo)).max(axis=0)
+    assert np.mean(err > 1e-4) < 5e-3 and np.median(err) < 1e-5
+
+
+def test_npm_in_kernel_and_host_paths_render_the_same_image():
+    s, _ = scenes.load("cornell-box", 24, 24)
+    jit = methods.create("npm", {"grid_levels": 4})
+    t = Tracer(s, TracerConfig(russian_roulette=False), jit)
+    for i in range(3):
+        jit.update(t.render_pass(4, 40 + i, collect=True).records)
+    host = methods.create("npm", {"grid_levels": 4, "inference": "torch"})
+    t_host = Tracer(s, TracerConfig(russian_roulette=False), host)
+    host.inference.load_state_dict(jit.inference.state_dict())
+    a = t.render_pass(16, 77).image.astype(np.float64)
+    b = t_host.render_pass(16, 77).image.astype(np.float64)
+    rel = np.abs(a - b).max(axis=2) / np.maximum(b.max(axis=2), 1e-6)
+    assert np.isfinite(a).all() and np.percentile(rel, 99) < 1e-3, np.percentile(rel, [50, 99])
+    assert abs(a.sum() / b.sum() - 1) < 1e-3

@@ -12,7 +12,9 @@ vectors (``drjit.nn``), which on the LLVM backend are vectorised across lanes.
 The torch modules stay the reference and the training path: every function here computes the same
 formula as its torch twin (named in its docstring) in float32, so pdfs and samples agree to float
 round-off (tested). Values are Python lists of ``mi.Float`` (one per feature or bin), so per-bin
-loops unroll into the kernel; nothing here loops over lanes.
+loops unroll into the kernel; nothing here loops over lanes. Sums are written ``a = a + b``, never
+``a += b``: Dr.Jit's in-place operators rebind the array object itself, which would also change the
+list entry it was taken from.
 """
 from __future__ import annotations
 
@@ -291,7 +293,7 @@ def sample_1d(P: list, xi, mode: str):
     x = dr.minimum(xi * total, below_total)
     j = mi.Int32(0)
     for c in cum:
-        j += mi.Int32(c <= x)
+        j = j + mi.Int32(c <= x)
     j = dr.minimum(j, len(segs) - 1)
     cum_before = dr.zeros(mi.Float, dr.width(x))
     a = dr.full(mi.Float, segs[0][0], dr.width(x))
@@ -313,3 +315,155 @@ def sample_1d(P: list, xi, mode: str):
     x_local = dr.minimum(dr.maximum(x_local, 0.0), h)
     t = dr.clip(a + x_local, 0.0, ONE_MINUS_EPS)
     return t, pdf_1d(P, t, mode)
+
+
+def spherical_harmonics_deg2(d) -> list:
+    """The first four of :func:`spherical_harmonics_deg4` (``encodings.spherical_harmonics_deg2``)."""
+    return spherical_harmonics_deg4(d)[:4]
+
+
+# ---- von Mises-Fisher mixtures (``methods/blocks/vmf.py``) -------------------------------------------------
+# Lobes are lists: weights [w_k], directions [mi.Vector3f], concentrations [κ_k].
+UNIFORM_KAPPA = 1e-5
+PRODUCT_UNIFORM_KAPPA = 1e-3
+LOG_2PI = math.log(2.0 * math.pi)
+LOG_4PI = math.log(4.0 * math.pi)
+
+
+def expm1(x):
+    """exp(x) - 1 without cancellation near 0 (Kahan: (u - 1)·x / log u with u = exp x)."""
+    dr, _ = _mi()
+    u = dr.exp(x)
+    return dr.select(u == 1.0, x, dr.select(u - 1.0 == -1.0, -1.0, (u - 1.0) * x / dr.log(u)))
+
+
+def log1p(x):
+    """log(1 + x) without cancellation near 0 (log u · x / (u - 1) with u = 1 + x)."""
+    dr, _ = _mi()
+    u = 1.0 + x
+    return dr.select(u == 1.0, x, dr.log(u) * x / (u - 1.0))
+
+
+def vmf_log_normalisation(kappa, uniform_below: float = UNIFORM_KAPPA):
+    """log C(κ) = log κ − log 2π − log(−expm1(−2κ)); −log 4π below ``uniform_below``."""
+    dr, _ = _mi()
+    k = dr.maximum(kappa, uniform_below)
+    value = dr.log(k) - LOG_2PI - dr.log(-expm1(-2.0 * k))
+    return dr.select(kappa < uniform_below, -LOG_4PI, value)
+
+
+def vmf_mixture_log_pdf(wo, weights: list, mu: list, kappa: list):
+    """log q(ω) = logsumexp_k(log w_k + log vMF_k(ω)) (``vmf.mixture_log_pdf``)."""
+    dr, _ = _mi()
+    terms = []
+    for w, m, k in zip(weights, mu, kappa):
+        exponent = dr.minimum(k * (dr.dot(m, wo) - 1.0), 0.0)
+        lobe = vmf_log_normalisation(k) + dr.select(k < UNIFORM_KAPPA, 0.0, exponent)
+        terms.append(dr.log(dr.maximum(w, 1e-38)) + lobe)
+    top = terms[0]
+    for t in terms[1:]:
+        top = dr.maximum(top, t)
+    total = dr.exp(terms[0] - top)
+    for t in terms[1:]:
+        total = total + dr.exp(t - top)
+    return top + dr.log(total)
+
+
+def _frame(axis):
+    """An orthonormal basis (s, t) perpendicular to the unit vector ``axis`` (Duff et al. 2017)."""
+    dr, mi = _mi()
+    x, y, z = axis.x, axis.y, axis.z
+    sign = dr.select(z >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + z)
+    b = x * y * a
+    return mi.Vector3f(1.0 + sign * x * x * a, sign * b, -sign * x), mi.Vector3f(b, sign + y * y * a, -y)
+
+
+def vmf_sample_lobe(mu, kappa, xi1, xi2):
+    """A direction from vMF(μ, κ): cos θ = 1 + log1p(ξ₁ expm1(−2κ))/κ, uniform below κ = 1e-5
+    (``vmf.sample_lobe``)."""
+    dr, mi = _mi()
+    k = dr.maximum(kappa, UNIFORM_KAPPA)
+    uniform = kappa < UNIFORM_KAPPA
+    cos = dr.clip(1.0 + log1p(xi1 * expm1(-2.0 * k)) / k, -1.0, 1.0)
+    cos = dr.select(uniform, 1.0 - 2.0 * xi1, cos)
+    sin = dr.sqrt(dr.maximum(1.0 - cos * cos, 0.0))
+    s_phi, c_phi = dr.sincos(TWO_PI * xi2)
+    axis = dr.select(uniform, mi.Vector3f(0.0, 0.0, 1.0), mu)
+    s, t = _frame(axis)
+    return (sin * c_phi) * s + (sin * s_phi) * t + cos * axis
+
+
+def vmf_sample_mixture_2d(weights: list, mu: list, kappa: list, xi1, xi2):
+    """ξ₁ picks the lobe and is rescaled within its interval to drive cos θ, ξ₂ the azimuth
+    (``vmf.sample_mixture_2d``). Returns (wo, the mixture's pdf at wo)."""
+    dr, mi = _mi()
+    cdf, acc = [], None
+    for w in weights:
+        acc = w if acc is None else acc + w
+        cdf.append(acc)
+    x = xi1 * cdf[-1]
+    k = mi.Int32(0)
+    for c in cdf:
+        k = k + mi.Int32(c <= x)
+    k = dr.minimum(k, len(weights) - 1)
+    lo, w_k, mu_k, kappa_k = dr.zeros(mi.Float, dr.width(x)), weights[0], mu[0], kappa[0]
+    for j in range(1, len(weights)):
+        sel = k == j
+        lo = dr.select(sel, cdf[j - 1], lo)
+        w_k = dr.select(sel, weights[j], w_k)
+        mu_k = dr.select(sel, mu[j], mu_k)
+        kappa_k = dr.select(sel, kappa[j], kappa_k)
+    xi_lobe = dr.select(w_k > 0, (x - lo) / dr.maximum(w_k, 1e-38), 0.5)
+    xi_lobe = dr.clip(xi_lobe, 0.0, 1.0 - 2.0 ** -24)
+    wo = vmf_sample_lobe(mu_k, kappa_k, xi_lobe, xi2)
+    return wo, dr.exp(vmf_mixture_log_pdf(wo, weights, mu, kappa))
+
+
+def vmf_cosine_product(weights: list, mu: list, kappa: list, normal, wi, kappa_c: float):
+    """Every lobe times vMF(n', κ_c), n' the normal face-forwarded to wi, in closed form, weights
+    renormalised in log space (``vmf.cosine_product``)."""
+    dr, mi = _mi()
+    n = dr.select(dr.dot(normal, wi) >= 0, normal, -normal)
+    log_c = lambda k: vmf_log_normalisation(k, PRODUCT_UNIFORM_KAPPA)  # noqa: E731
+    log_c_b = vmf_log_normalisation(mi.Float(kappa_c), PRODUCT_UNIFORM_KAPPA)
+    out_mu, out_kappa, log_w = [], [], []
+    for w, m_a, k_a in zip(weights, mu, kappa):
+        m = k_a * m_a + kappa_c * n
+        k = dr.norm(m)
+        near_antipodal = k < PRODUCT_UNIFORM_KAPPA
+        m_p = dr.select(near_antipodal, m_a, m / dr.maximum(k, 1e-30))
+        k = dr.select(near_antipodal, 0.0, k)
+        exponent = (dr.minimum(k_a * (dr.dot(m_p, m_a) - 1.0), 0.0)
+                    + dr.minimum(kappa_c * (dr.dot(m_p, n) - 1.0), 0.0))
+        out_mu.append(m_p)
+        out_kappa.append(k)
+        log_w.append(dr.log(dr.maximum(w, 1e-38)) + log_c(k_a) + log_c_b - log_c(k) + exponent)
+    top = log_w[0]
+    for x in log_w[1:]:
+        top = dr.maximum(top, x)
+    e = [dr.exp(x - top) for x in log_w]
+    total = e[0]
+    for x in e[1:]:
+        total = total + x
+    return [x / total for x in e], out_mu, out_kappa
+
+
+def vmf_mixture_from_raw(raw: list):
+    """NPM's output parameterisation for inference (``vmf.mixture_from_raw``'s values): per lobe
+    λ = exp(clamp(r0, −10, 15)), κ = exp(clamp(r1, −10, 15)), θ = π σ(r2), φ = 2π σ(r3)."""
+    dr, mi = _mi()
+    lam, mu, kappa = [], [], []
+    for j in range(len(raw) // 4):
+        r0, r1, r2, r3 = raw[4 * j:4 * j + 4]
+        lam.append(dr.exp(dr.clip(r0, -10.0, 15.0)))
+        kappa.append(dr.exp(dr.clip(r1, -10.0, 15.0)))
+        theta = math.pi / (1.0 + dr.exp(-r2))
+        phi = TWO_PI / (1.0 + dr.exp(-r3))
+        s_t, c_t = dr.sincos(theta)
+        s_p, c_p = dr.sincos(phi)
+        mu.append(mi.Vector3f(s_t * c_p, s_t * s_p, c_t))
+    total = lam[0]
+    for x in lam[1:]:
+        total = total + x
+    return [x / total for x in lam], mu, kappa

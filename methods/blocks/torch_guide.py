@@ -67,6 +67,37 @@ class TorchGuide(Guide):
         """Every torch module the guide holds (moved to the GPU under a CUDA variant)."""
         return []
 
+    # ---- render-time evaluation inside the tracer's Dr.Jit kernels (optional) ----------------------------
+    def use_inference(self, choice: str) -> None:
+        """``jit``: answer queries in Dr.Jit from an export of the weights (:meth:`build_jit`), on the
+        compacted live lanes (``compact_queries``); ``torch``: host batches; ``auto``: jit on LLVM, torch
+        under a CUDA variant (where torch runs on the GPU)."""
+        if choice == "auto":
+            import mitsuba as mi
+            choice = "torch" if (mi.variant() or "").startswith("cuda") else "jit"
+        self.inference_path = choice
+        self.host = choice == "torch"
+        # compacted queries, measured on door (DF-L, 4 spp): 0.46 s a pass against 0.75 s in the megakernel,
+        # which runs every SIMD packet until its longest path ends
+        self.compact_queries = not self.host
+        self.jit = None
+
+    def build_jit(self):
+        """The Dr.Jit evaluator of the current inference weights (a guide with a jit path)."""
+        raise NotImplementedError
+
+    def jit_net(self):
+        """The Dr.Jit export of the current weights, built once per weight change."""
+        if self.jit is None:
+            self.jit = self.build_jit()
+        return self.jit
+
+    def refresh_jit(self) -> None:
+        """The weights changed: rebuild the export now, outside the tracer's symbolic loop."""
+        self.jit = None
+        if not getattr(self, "host", True):
+            self.jit_net()
+
     def time_ops(self, batch_sizes, repeats: int) -> list[dict]:
         """Benchmark rows (``bench neural``'s Table 2): per batch size, milliseconds per operation of
         the method's own networks on random inputs, keys ``batch`` and ``<operation>_ms``."""
