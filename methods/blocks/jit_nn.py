@@ -226,16 +226,22 @@ def bin_densities(logits: list) -> list:
     """P_i = N softmax(logits)_i (``density1d.bin_densities``). Dr.Jit's LLVM kernels flush
     subnormal floats to zero, so a value below 2^-126 (a bin, or a product of two bins in a pdf) is
     0 here where torch keeps a subnormal: no sampler can reach such a bin on either path."""
+    n = len(logits)
+    return [p * n for p in softmax(logits)]
+
+
+def softmax(values: list) -> list:
+    """exp(x_i - max) / Σ_j exp(x_j - max) over a list of per-lane values."""
     dr, _ = _mi()
-    m = logits[0]
-    for x in logits[1:]:
+    m = values[0]
+    for x in values[1:]:
         m = dr.maximum(m, x)
-    e = [dr.exp(x - m) for x in logits]
+    e = [dr.exp(x - m) for x in values]
     total = e[0]
     for x in e[1:]:
         total = total + x
-    scale = len(logits) / total
-    return [x * scale for x in e]
+    inv = 1.0 / total
+    return [x * inv for x in e]
 
 
 def _pick(values: list, index):
@@ -439,14 +445,7 @@ def vmf_cosine_product(weights: list, mu: list, kappa: list, normal, wi, kappa_c
         out_mu.append(m_p)
         out_kappa.append(k)
         log_w.append(dr.log(dr.maximum(w, 1e-38)) + log_c(k_a) + log_c_b - log_c(k) + exponent)
-    top = log_w[0]
-    for x in log_w[1:]:
-        top = dr.maximum(top, x)
-    e = [dr.exp(x - top) for x in log_w]
-    total = e[0]
-    for x in e[1:]:
-        total = total + x
-    return [x / total for x in e], out_mu, out_kappa
+    return softmax(log_w), out_mu, out_kappa
 
 
 def vmf_mixture_from_raw(raw: list):
