@@ -173,14 +173,13 @@ class JitDF:
         self.theta_table = jit_nn.JitDenseGrid.table(net.theta_grid)
         self.phi_table = jit_nn.JitDenseGrid.table(net.phi_grid)
         self.theta_mlp, self.phi_mlp = jit_nn.JitMLP(net.theta_mlp), jit_nn.JitMLP(net.phi_mlp)
-        centre, extent = (x.detach().cpu().numpy().astype(float) for x in box)
-        self.centre, self.extent = [float(c) for c in centre], [float(e) for e in extent]
+        self.position = jit_nn.BoxMap(box)
         self.nbytes = int(4 * (2 * net.theta_grid.table.numel())) + self.theta_mlp.nbytes + self.phi_mlp.nbytes
 
     def encode(self, query):
         """(θ grid features, φ grid features, SH | OneBlob) of a query: one grid lookup for both nets."""
         jn = self.jn
-        pos = [0.5 + (query.p[k] - self.centre[k]) / self.extent[k] for k in range(3)]
+        pos = self.position(query.p)
         rows = self.grid.lookup(pos)
         shared = jn.spherical_harmonics_deg4(query.wi) + jn.one_blob(jn.vertex_aux(query.n, query.roughness),
                                                                      self.oneblob_bins)
@@ -228,8 +227,10 @@ class JitDF:
         P_theta = self.theta(enc)
         u_b, v_b = jn.dir_to_square_theta(wo_bsdf)
         if pick is None:    # no strategy given: every lane samples, the BSDF direction gets its own φ pass
-            wo, pdf_wo = self.sample(query, u2)
-            return wo, pdf_wo, self.pdf_at(P_theta, enc, wo_bsdf), self.pdf_at(P_theta, enc, wo_nee)
+            u, p_u = jn.sample_1d(P_theta, u2.x, mode)
+            v, p_v = jn.sample_1d(self.phi(enc, u), u2.y, mode)
+            return (jn.square_to_dir_theta(u, v), p_u * p_v * SQUARE_TO_SOLID_ANGLE,
+                    self.pdf_at(P_theta, enc, wo_bsdf), self.pdf_at(P_theta, enc, wo_nee))
         u_g, _ = jn.sample_1d(P_theta, u2.x, mode)
         u = dr.select(pick, u_g, u_b)
         P_phi = self.phi(enc, u)

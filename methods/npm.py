@@ -200,8 +200,7 @@ class JitNPM:
         self.table = jit_nn.JitDenseGrid.table(net.grid)
         self.mlp = jit_nn.JitMLP(net.mlp)
         self.oneblob_bins = net.oneblob_bins
-        centre, extent = (x.detach().cpu().numpy().astype(float) for x in box)
-        self.centre, self.extent = [float(c) for c in centre], [float(e) for e in extent]
+        self.position = jit_nn.BoxMap(box)
         self.nbytes = int(4 * net.grid.table.numel()) + self.mlp.nbytes
 
     def lanes(self, query):
@@ -218,7 +217,7 @@ class JitNPM:
         """(weights, μ, κ) lists of the render-time mixture (cosine product on reflective lanes)."""
         import drjit as dr
         jn = self.jn
-        pos = [0.5 + (query.p[k] - self.centre[k]) / self.extent[k] for k in range(3)]
+        pos = self.position(query.p)
         features = (self.grid.interpolate(self.table, self.grid.lookup(pos)) + jn.spherical_harmonics_deg2(query.wi)
                     + jn.one_blob(jn.vertex_aux(query.n, query.roughness), self.oneblob_bins))
         w, mu, kappa = jn.vmf_mixture_from_raw(self.mlp(features))

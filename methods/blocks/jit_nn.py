@@ -32,6 +32,18 @@ def _mi():
     return dr, mi
 
 
+# ---- position input ---------------------------------------------------------------------------------
+class BoxMap:
+    """x -> 0.5 + (x - centre)/extent per axis, the torch guides' ``_position`` with their scene box."""
+
+    def __init__(self, box):
+        centre, extent = (x.detach().cpu().numpy().astype(float) for x in box)
+        self.centre, self.extent = [float(c) for c in centre], [float(e) for e in extent]
+
+    def __call__(self, p) -> list:
+        return [0.5 + (p[k] - self.centre[k]) / self.extent[k] for k in range(3)]
+
+
 # ---- MLPs ------------------------------------------------------------------------------------------
 class JitMLP:
     """A bias-free ReLU MLP (:func:`methods.blocks.mlp.mlp`) as packed Dr.Jit matrices. The input
