@@ -99,6 +99,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key (YAML value; dots for nesting), e.g. --set preset=paper --set scale=4")
 
+    cv = sub.add_parser("curve", help="relMSE against the budget: the config run once per budget, log-log plot and "
+                        "the budget from which each method beats PT")
+    cv.add_argument("config", help="YAML config (its own budget is replaced by each of these)")
+    group = cv.add_mutually_exclusive_group(required=True)
+    group.add_argument("--spp", type=_positive("--spp"), nargs="+", help="spp budgets, e.g. 64 128 256 512")
+    group.add_argument("--seconds", type=float, nargs="+", help="time budgets in seconds")
+    cv.add_argument("--out", help="output folder (default results/<name>-curve; one sub-folder per budget)")
+    cv.add_argument("--quiet", action="store_true", help="no progress bars or per-run lines")
+    cv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, as in run")
+
     rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
     rep.add_argument("folder")
 
@@ -134,6 +144,11 @@ def main(argv=None) -> int:
             return bench_tracer(args)
         if args.command == "run":
             return _run(args)
+        if args.command == "curve":
+            from harness import curve
+            kind, budgets = ("spp", args.spp) if args.spp else ("seconds", args.seconds)
+            curve.run_curve(args.config, kind, budgets, _overrides(args.set), args.out, quiet=args.quiet)
+            return 0
         if args.command == "report":
             return _report(args.folder)
         if args.command == "thresholds":

@@ -435,10 +435,15 @@ def _plots(conv, folder, scenes, methods) -> list:
             ax.grid(True, which="both", alpha=0.3)
         axes[0].legend()
         fig.suptitle(f"{scene}: relMSE (mean over runs, band = min..max)")
-        fig.tight_layout()
-        path = os.path.join(folder, "plots", f"{scene}_convergence.png")
-        fig.savefig(path + ".tmp.png", dpi=100)
-        plt.close(fig)
-        os.replace(path + ".tmp.png", path)
-        paths.append(path)
+        paths.append(save_png(fig, os.path.join(folder, "plots", f"{scene}_convergence.png")))
     return paths
+
+
+def save_png(fig, path: str) -> str:
+    """Write a matplotlib figure atomically (a reader never sees half a PNG) and close it."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout()
+    fig.savefig(path + ".tmp.png", dpi=100)
+    plt.close(fig)
+    os.replace(path + ".tmp.png", path)
+    return path
