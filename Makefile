@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all reproduce thresholds bench clean-venv
+.PHONY: setup test test-all reproduce thresholds bench stress clean-venv
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) harness/backend.py
@@ -28,9 +28,13 @@ ARGS ?=
 reproduce: $(STAMP)
 	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml $(ARGS)
 	@echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)"
+	@echo "pages: $(CURDIR)/results/equal-spp/report.html $(CURDIR)/results/equal-time/report.html (index: $(CURDIR)/results/index.html)"
 
 thresholds: $(STAMP)
 	$(PY) -m harness thresholds configs/ci.yaml $(if $(METHODS),--methods $(METHODS))
+
+stress: $(STAMP)
+	$(PY) -m harness stress $(if $(METHODS),--methods $(METHODS))
 
 bench: $(STAMP)
 	$(PY) -m harness bench tracer --scene cornell-box --width 320 --height 180 --spp 64

@@ -201,25 +201,52 @@ def setup_libllvm() -> int:
     Installs only where it can (root and apt-get); elsewhere it prints what to install and returns 0,
     because a machine may use the CUDA variant alone. Returns non-zero only if an install failed.
     """
-    import shutil
-    import subprocess
-    import sys
     path = os.environ.get("DRJIT_LIBLLVM_PATH")
     if (path and os.path.isfile(path)) or find_libllvm():
         return 0
+    return _apt_install("libllvm19", "Dr.Jit's LLVM backend needs libLLVM >= 17", f"libLLVM >= {MIN_LLVM}",
+                        INSTALL_HINT)
+
+
+def _apt_install(package: str, why: str, what: str, hint: str) -> int:
+    """Install a Debian package where this process can (root and apt-get, with one ``apt-get update``
+    retry); elsewhere print one warning line. Returns non-zero only if an install failed."""
+    import shutil
+    import subprocess
+    import sys
     if hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("apt-get"):
-        print("installing libllvm19 (Dr.Jit's LLVM backend needs libLLVM >= 17)", flush=True)
+        print(f"installing {package} ({why})", flush=True)
         quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.STDOUT}
-        if subprocess.run(["apt-get", "install", "-y", "-q", "libllvm19"], **quiet).returncode != 0:
+        if subprocess.run(["apt-get", "install", "-y", "-q", package], **quiet).returncode != 0:
             subprocess.run(["apt-get", "update", "-q"], **quiet)
-            if subprocess.run(["apt-get", "install", "-y", "-q", "libllvm19"], **quiet).returncode != 0:
-                print(f"error: apt-get could not install libllvm19; {INSTALL_HINT}", file=sys.stderr)
+            if subprocess.run(["apt-get", "install", "-y", "-q", package], **quiet).returncode != 0:
+                print(f"error: apt-get could not install {package}; {hint}", file=sys.stderr)
                 return 1
         return 0
-    print(f"warning: no libLLVM >= {MIN_LLVM} here and no root/apt-get to install it; {INSTALL_HINT}",
-          file=sys.stderr)
+    print(f"warning: no {what} here and no root/apt-get to install it; {hint}", file=sys.stderr)
     return 0
 
 
+def find_chromium() -> str | None:
+    """The browser the report's page test drives: $GUIDING_CHROMIUM, else chromium on the PATH."""
+    import shutil
+    given = os.environ.get("GUIDING_CHROMIUM")
+    if given:
+        return given if os.path.isfile(given) else None
+    return next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
+
+
+CHROMIUM_HINT = ("install Debian's chromium ('apt-get install chromium', as root) or set GUIDING_CHROMIUM to a "
+                 "Chromium binary; the report page's browser test needs it")
+
+
+def setup_chromium() -> int:
+    """``make setup`` step, stdlib only: install Debian's chromium (for the report page's browser test)
+    where it can (root and apt-get); elsewhere one warning line. Non-zero only if an install failed."""
+    if find_chromium():
+        return 0
+    return _apt_install("chromium", "the report page is tested in a real browser", "chromium", CHROMIUM_HINT)
+
+
 if __name__ == "__main__":
-    raise SystemExit(setup_libllvm())
+    raise SystemExit(setup_libllvm() or setup_chromium())

@@ -109,6 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--quiet", action="store_true", help="no progress bars or per-run lines")
     cv.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, as in run")
 
+    st = sub.add_parser("stress", help="every method against numerical stress cases (bad records, degenerate "
+                        "scenes, extreme lights): one pass/fail table with the counts")
+    st.add_argument("--methods", nargs="+", default=None, help="registry names (default: every registered method)")
+    st.add_argument("--quick", action="store_true", help="a subset of the cases (the fast test suite's)")
+    st.add_argument("--long", type=_positive("--long"), default=24, help="passes of the long-training case")
+    st.add_argument("--out", help="output folder (default results/stress)")
+
     rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
     rep.add_argument("folder")
 
@@ -148,6 +155,11 @@ def main(argv=None) -> int:
             from harness import curve
             kind, budgets = ("spp", args.spp) if args.spp else ("seconds", args.seconds)
             curve.run_curve(args.config, kind, budgets, _overrides(args.set), args.out, quiet=args.quiet)
+            return 0
+        if args.command == "stress":
+            from harness import stress
+            folder = stress.run_stress(args.methods, quick=args.quick, out=args.out, long_passes=args.long)
+            print(f"stress table: {folder}/table.md (.csv)")
             return 0
         if args.command == "report":
             return _report(args.folder)
@@ -213,7 +225,7 @@ def _report(folder) -> int:
         raise UserError(f"{folder} is not an experiment folder (no cells/)")
     paths = report.write_report(folder)
     print(f"tables: {paths['table_md']} (.csv, .tex), ranking: {paths['ranking']}, "
-          f"plots: {os.path.join(folder, 'plots')}")
+          f"plots: {os.path.join(folder, 'plots')}, page: {paths['html']}")
     return 0
 
 

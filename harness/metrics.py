@@ -32,11 +32,11 @@ Images are used at native scale: no tone mapping or normalisation, because
 
 Several incompatible "relMSE" definitions exist in public code (eps added to
 ``r`` or ``r**2``, different eps values, r = 0 treated as 0, trimming by pixel
-instead of element, float32 accumulation; see metrics.md section 4).  Numbers
+instead of element, float32 accumulation).  Numbers
 from other codebases or papers are therefore not comparable with ours; to
 compare, recompute their definition from our saved images.
 
-HDR-FLIP (section 7) lives elsewhere; this module never imports Mitsuba or FLIP.
+HDR-FLIP lives in :mod:`harness.flip`; this module never imports Mitsuba or FLIP.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def _check_inputs(y, r) -> tuple[np.ndarray, np.ndarray]:
         raise MetricInputError(f"shape mismatch: estimate y {y.shape} vs reference r {r.shape}")
     n_bad_ref = int(r.size - np.count_nonzero(np.isfinite(r)))
     if n_bad_ref:
-        # An invalid reference is never scored (section 2.1).
+        # An invalid reference is never scored: every number against it would be meaningless.
         raise MetricInputError(
             f"reference r has {n_bad_ref} non-finite element(s) (NaN or Inf); refusing to score"
         )
@@ -186,8 +186,8 @@ def image_metrics(
 ) -> dict:
     """All per-run metrics of estimate ``y`` against reference ``r`` (both (H, W, 3)).
 
-    Returns the per-run record of metrics.md section 9 without FLIP and
-    reference-key fields.  Metrics are computed over valid pixels only;
+    Returns the per-run record (relMSE, untrimmed relMSE, MSE, MAPE, counts, status); FLIP is
+    :func:`harness.flip.hdr_flip`.  Metrics are computed over valid pixels only;
     ``status`` is "ok", "nonfinite" (some pixels excluded) or
     "no_valid_pixels" (every metric NaN).  Raises MetricInputError for a bad
     shape/dtype, mismatched shapes or a non-finite reference.
@@ -268,7 +268,7 @@ def t975(dof: int) -> float:
 
 
 def aggregate(values) -> dict:
-    """Summarise one metric's per-run values m_1..m_R (metrics.md section 8).
+    """Summarise one metric's per-run values m_1..m_R.
 
     Returns R, mean, std (sample, ddof=1), se = std/sqrt(R), ci95 (t-based
     95 % half-width), median, min and max.  With R = 1 the spread values are

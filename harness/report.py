@@ -109,6 +109,8 @@ def summarize(runs):
                     "relmse_min": agg["min"], "relmse_max": agg["max"],
                     "relmse_untrimmed_mean": float(g["relmse_untrimmed"].mean()), "mape_mean": float(g["mape"].mean()),
                     "mse_mean": float(g["mse"].mean()),
+                    "flip_mean": _mean_or_nan(_column(g, "flip", float("nan"))),
+                    "flip_std": float(_column(g, "flip", float("nan")).std(ddof=1)) if len(g) > 1 else float("nan"),
                     "seconds_mean": _mean_or_nan(_column(g, "seconds", float("nan"))),
                     "training_share_time_mean": _mean_or_nan(_column(g, "training_share_time", float("nan"))),
                     "spp_mean": float(g["spp"].mean()), "n_runs_flagged": int(len(bad)),
@@ -254,6 +256,8 @@ def write_report(folder: str) -> dict:
         from harness.backend import UserError
         raise UserError(f"no finished runs in {folder}")
     scenes, methods = _order(folder, runs)
+    from harness import html
+    runs = html.backfill_flip(folder, runs)
     runs = runs.assign(_s=runs.scene.map(scenes.index), _m=runs.method.map(methods.index)).sort_values(
         ["_s", "_m", "seed"]).drop(columns=["_s", "_m"])
     summary = summarize(runs)
@@ -279,6 +283,7 @@ def write_report(folder: str) -> dict:
                    + " & ".join(tcells) + " \\\\")
     notes = _footnotes(summary, floors, scenes, definition, runs)
     lines += _markdown_notes(notes)
+    lines += _flip_table(summary, scenes, methods)
     tex += ["\\bottomrule", "\\end{tabular}"] + [f"% {line}" for block in notes for line in block]
     paths = {"table_md": os.path.join(folder, "table.md"), "table_csv": os.path.join(folder, "table.csv"),
              "table_tex": os.path.join(folder, "table.tex"), "ranking": os.path.join(folder, "ranking.md")}
@@ -287,7 +292,26 @@ def write_report(folder: str) -> dict:
     write_atomic(paths["table_tex"], "\n".join(tex) + "\n")
     write_atomic(paths["ranking"], _ranking(summary, methods, definition, runs=runs, scenes=scenes, floors=floors))
     paths["plots"] = _plots(conv, folder, scenes, methods)
+    paths["html"] = html.write_page(folder, runs, summary, scenes, methods, floors)
     return paths
+
+
+def _flip_table(summary, scenes, methods) -> list:
+    """HDR-FLIP of the final images (mean ± std over runs), as the DF authors' viewer reports it beside
+    relMSE; empty when no run stored it (runs from before FLIP was measured)."""
+    if not summary.flip_mean.notna().any():
+        return []
+    lines = ["", "## HDR-FLIP (mean ± std over runs; 0 = identical to the reference)", "",
+             "| scene | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    for scene in scenes:
+        cells = []
+        for method in methods:
+            sel = summary[(summary.scene == scene) & (summary.method == method)]
+            r = sel.iloc[0] if len(sel) else None
+            cells.append("–" if r is None or r.flip_mean != r.flip_mean else
+                         f"{r.flip_mean:.3f}" + ("" if r.flip_std != r.flip_std else f" ± {r.flip_std:.2g}"))
+        lines.append(f"| {scene} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _experiment_name(folder, runs) -> str:
@@ -439,10 +463,11 @@ def _plots(conv, folder, scenes, methods) -> list:
     return paths
 
 
-def save_png(fig, path: str) -> str:
+def save_png(fig, path: str, tight: bool = True) -> str:
     """Write a matplotlib figure atomically (a reader never sees half a PNG) and close it."""
     import matplotlib.pyplot as plt
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     fig.savefig(path + ".tmp.png", dpi=100)
     plt.close(fig)
     os.replace(path + ".tmp.png", path)

@@ -24,7 +24,9 @@ whose last passes may be that small), which compiles (or loads from Dr.Jit's
 disk cache) every kernel the run will use; then a fresh instance is timed. Time is split into tracing,
 guide inference (host guides; a guide fused into the Dr.Jit kernels is part of tracing), guide training
 and cache training (``UpdateResult.cache_seconds``). Snapshot metrics are computed outside
-the timed regions. Peak memory is the process's peak RSS during the cell (Linux ``VmHWM``, reset per cell).
+the timed regions. Peak memory is the process's peak RSS (Linux ``VmHWM``), reset at the start of the cell and again when
+training ends, so the row has the training phase's and the guiding-only phase's peaks (and the guide's
+own bytes, ``Guide.memory``, at the end of each).
 
 **Store**: ``results/<experiment>/cells/<key>.json``, one file per finished cell written atomically,
 keyed by a hash of everything that affects its result; a rerun skips existing cells, so a sweep killed
@@ -231,6 +233,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
         _take_snapshots(exp, guide, cell, ref)
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
         guide.end_training()
+        _end_training_phase_memory(guide, cell)
     return _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
 
 
@@ -285,6 +288,7 @@ class _CellTally:
     groups: dict = dataclasses.field(default_factory=dict)   # image_group key -> ImageGroup (combine_images)
     pass_log: list = dataclasses.field(default_factory=list)  # [training?, spp, seconds] of every pass
     conv: list = dataclasses.field(default_factory=list)      # convergence rows
+    memory: dict = dataclasses.field(default_factory=dict)    # per-phase peak RSS and guide MB
 
 
 def _freeze(guide, cell: _CellTally) -> None:
@@ -295,6 +299,24 @@ def _freeze(guide, cell: _CellTally) -> None:
         dt = time.perf_counter() - t_up
     cell.times["training"] += dt
     cell.times["training_phase"] += dt
+    _end_training_phase_memory(guide, cell)
+
+
+def _end_training_phase_memory(guide, cell: _CellTally) -> None:
+    """Peak RSS and guide bytes of the training phase, then a fresh peak for the guiding-only phase
+    (the tables' memory columns: a method that needs much more memory to learn than to render shows it)."""
+    cell.memory["peak_rss_training_mb"] = _peak_rss_mb()
+    cell.memory["guide_mb_training"] = _guide_mb(guide)
+    _reset_peak_rss()
+
+
+def _max_or_none(*values):
+    known = [v for v in values if v is not None]
+    return max(known) if known else None
+
+
+def _guide_mb(guide) -> float:
+    return float(sum(v for v in guide.memory().values() if isinstance(v, (int, float)))) / 2**20
 
 
 def _run_pass(tracer, guide, cell: _CellTally, training: bool, pass_spp: int, run_seed: int):
@@ -366,14 +388,20 @@ def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int
     m = metrics.image_metrics(final, ref)
     if not cell.conv or cell.conv[-1]["spp"] != spp:
         cell.conv.append(_convergence_row(spp, elapsed, m))
+    from harness.flip import hdr_flip
+    m["flip"] = hdr_flip(final, ref)[0]  # the final image only: about 1 s at 192x108 on this CPU
     tracing = elapsed - t["inference"] - t["training"] - t["cache"]
+    peak_train, peak_render = cell.memory.get("peak_rss_training_mb"), _peak_rss_mb()
     row = {**m, "spp": spp, "passes": cell.passes, "training_passes": cell.training_passes,
            "training_share_realised": (cell.train_spp / spp) if spp else 0.0,
            "training_share_time": (t["training_phase"] / elapsed) if elapsed else 0.0,
            "budget_error": (elapsed / exp.budget - 1.0) if timed_budget else float("nan"),
            "seconds": elapsed, "seconds_tracing": tracing, "seconds_inference": t["inference"],
            "seconds_training": t["training"], "seconds_cache": t["cache"],
-           "seconds_training_phase": t["training_phase"], "peak_rss_mb": _peak_rss_mb(),
+           "seconds_training_phase": t["training_phase"], "peak_rss_mb": _max_or_none(peak_train, peak_render),
+           # by phase: the training phase's (None without training) and the guiding-only phase's
+           "peak_rss_training_mb": peak_train, "peak_rss_render_mb": peak_render,
+           "guide_mb_training": cell.memory.get("guide_mb_training"), "guide_mb_render": _guide_mb(guide),
            "n_nonfinite_samples": cell.n_bad, "records_dropped": json.dumps(cell.dropped), "method_seed": mseed,
            "pass_log": json.dumps(cell.pass_log),
            "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(),

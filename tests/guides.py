@@ -212,3 +212,25 @@ class RejectingGuide(LearnedLobeGuide):
         learned = super().update(records)
         learned.rejected = int(records.size) // 10
         return learned
+
+
+class FragileGuide(LearnedLobeGuide):
+    """A learning guide that trusts its records (for the stress table's own test): its lobe axis is
+    the weighted mean direction with no finiteness check, so one NaN record makes the axis, the pdf
+    and the state NaN, and it counts nothing as rejected."""
+    name = "test-fragile"
+
+    def __init__(self, config=None, **overrides):
+        super().__init__(config, **overrides)
+        self.axis_state = np.array(self.axis, np.float64)
+
+    def update(self, records):
+        self.updates += 1
+        r = records.numpy()
+        if records.size:
+            w = r["Li"].mean(axis=1) * r["bsdf_cos"].mean(axis=1) / r["pdf"]
+            d = (w[:, None] * r["wo"]).sum(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                self.axis_state = d / np.linalg.norm(d)
+            self.axis = tuple(float(x) for x in self.axis_state)
+        return UpdateResult()

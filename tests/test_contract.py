@@ -2,7 +2,7 @@
 code. A new entry in ``methods.REGISTRY`` is tested here without a line added.
 
 * sampler vs pdf (χ²), ∫pdf = 1, pdf(sample) = returned pdf, pdf > 0 where the target's mass is, after a
-  short fit on each of four synthetic incident-radiance targets (``tests/contract.py``);
+  short fit on each of four synthetic incident-radiance targets (``harness/contract.py``);
 * bad training records (NaN, Inf, negative, zero pdf, 1e30): the unusable ones are counted
   (``UpdateResult.rejected``), guide and image stay finite;
 * unbiased through the shared tracer after a real training run: the furnace against its analytic
@@ -23,7 +23,7 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 import methods  # noqa: E402
-from contract import TARGETS, Fit, fitted, query, sampler_problems, train_on_synthetic  # noqa: E402
+from harness.contract import TARGETS, Fit, fitted, query, sampler_problems, train_on_synthetic  # noqa: E402
 from guides import LobeGuide  # noqa: E402
 from harness.reference import render_native  # noqa: E402
 from harness.runner import learn_from_pass  # noqa: E402

@@ -15,7 +15,7 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 import methods  # noqa: E402
-from contract import SIGNIFICANCE, mixture_chi2  # noqa: E402
+from harness.contract import SIGNIFICANCE, mixture_chi2  # noqa: E402
 from harness import scenes  # noqa: E402
 from harness.reference import render_native  # noqa: E402
 from harness.tracer import Tracer, TracerConfig  # noqa: E402

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from chi2 import assert_sphere_sampler
-from contract import _SHAPES
+from harness.contract import _SHAPES
 from harness.backend import init
 from methods import ppg
 from methods.base import Query
@@ -20,7 +20,7 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 
-# the contract's four synthetic targets (tests/contract.py), unnormalised: PPG's D-tree normalises
+# the contract's four synthetic targets (harness/contract.py), unnormalised: PPG's D-tree normalises
 # itself, and the χ² calibration below was measured on these scales
 TARGETS = _SHAPES
 

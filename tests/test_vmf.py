@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from contract import SIGNIFICANCE, mixture_chi2
+from harness.contract import SIGNIFICANCE, mixture_chi2
 from methods.blocks import vmf
 
 KAPPAS = [1e-6, 1e-4, 1e-3, 0.1, 1.0, 10.0, 1e3, 1e5]

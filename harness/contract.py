@@ -1,4 +1,5 @@
-"""The contract every registered guide must meet, as checks that return what they found wrong.
+"""The contract every registered guide must meet, as checks that return what they found wrong
+(used by the test suite, ``tests/test_contract.py``, and by ``python -m harness stress``).
 
 The checks know nothing about any method: a guide is fitted through its own ``update`` on synthetic
 training records (:func:`synthetic_records`, every record field filled, so any method finds what it
@@ -13,11 +14,14 @@ from __future__ import annotations
 
 import zlib
 
-import drjit as dr
-import mitsuba as mi
 import numpy as np
 
-from methods.base import Query, Records
+from harness.backend import init
+
+mi = init()  # the variant first: the records below are Mitsuba arrays
+import drjit as dr  # noqa: E402
+
+from methods.base import Query, Records  # noqa: E402
 
 INV_4PI = 1.0 / (4.0 * np.pi)
 SIGNIFICANCE = 1e-5   # of the mixture χ² (see mixture_chi2 for why this low)
@@ -61,21 +65,29 @@ def query_point(scene) -> np.ndarray:
     return (np.array(box.min, np.float64).ravel() + np.array(box.max, np.float64).ravel()) / 2
 
 
-def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, bad: str | None = None) -> Records:
+BAD_VALUES = {"nan": np.nan, "inf": np.inf, "negative": -5.0, "zero-pdf": None, "huge": 1e30, "subnormal-pdf": 1e-40}
+
+
+def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, bad: str | None = None,
+                      bad_share: float = 0.2) -> tuple[Records, int]:
     """``n`` records in a box of half-size ``spread`` around ``p0`` whose directions are uniform on the sphere and whose incident
     radiance is ``target(wo)``: f·cos = 1, pdf = 1/(4 pi), drawn at a guided vertex whose BSDF and guide
     pdfs were both uniform (pdf_bsdf = pdf_guide = 1/(4 pi)), the path ending at the next vertex (so
-    Li = next_Le, no smooth next vertex, no NEE sample). ``bad`` poisons a fifth of the records
-    with NaN, Inf, a negative value, a zero pdf or 1e30 (in Li and the pdf) for robustness checks."""
+    Li = next_Le, no smooth next vertex, no NEE sample). ``bad`` poisons a share (``bad_share``, a
+    fifth by default) of the records for robustness checks: NaN, Inf or 1e30 in Li and the pdf, a
+    negative Li, a zero pdf, or a subnormal float32 pdf (1e-40). Returns (records, number poisoned)."""
     wo = rng.normal(size=(n, 3))
     wo /= np.linalg.norm(wo, axis=1, keepdims=True)
     Li = np.repeat(target(wo)[:, None], 3, axis=1)
     pdf = np.full(n, INV_4PI)
+    sel = np.zeros(n, bool)
     if bad is not None:
-        sel = rng.random(n) < 0.2
-        value = {"nan": np.nan, "inf": np.inf, "negative": -5.0, "zero-pdf": None, "huge": 1e30}[bad]
+        sel = rng.random(n) < bad_share
+        value = BAD_VALUES[bad]
         if value is None:
             pdf[sel] = 0.0
+        elif bad == "subnormal-pdf":
+            pdf[sel] = value
         else:
             Li[sel] = value
             pdf[sel] = value if bad != "negative" else pdf[sel]
@@ -93,15 +105,18 @@ def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, ba
         albedo_specular=c3(0.0), Ls_nee=c3(0.0), next_query=mi.Bool(np.zeros(n, bool)), next_p=mi.Point3f(f3(p + wo)),
         next_n=f3(-wo), next_roughness=f1(1.0), next_albedo_diffuse=c3(0.5), next_albedo_specular=c3(0.0),
         next_Le=c3(Li), nee_wo=f3(up), nee_pdf=f1(0.0), nee_Li=c3(0.0), nee_bsdf_cos=c3(0.0), size=n, spp=spp,
-        counts={})
+        counts={}), int(sel.sum())
 
 
 class Fit:
     """What a fit needs: the scene (for ``prepare``), the query point, the target, a seeded generator."""
 
-    def __init__(self, scene, target_name: str, passes: int = 3, n: int = 60_000, spp: int = 4, bad=None):
+    def __init__(self, scene, target_name: str, passes: int = 3, n: int = 60_000, spp: int = 4, bad=None,
+                 bad_share: float = 0.2, bad_every_pass: bool = False):
         self.scene, self.target_name, self.target = scene, target_name, TARGETS[target_name]
         self.passes, self.n, self.spp, self.bad = passes, n, spp, bad
+        self.bad_share, self.bad_every_pass = bad_share, bad_every_pass
+        self.injected = 0  # records poisoned so far
         self.p0 = query_point(scene)
         box = scene.bbox()
         self.spread = 0.25 * (np.array(box.max, np.float64).ravel() - np.array(box.min, np.float64).ravel())
@@ -110,17 +125,21 @@ class Fit:
         self.rng = np.random.default_rng(zlib.crc32(target_name.encode()))
 
     def records(self, bad=None) -> Records:
-        return synthetic_records(self.target, self.n, self.p0, self.spread, self.rng, self.spp, self.width * self.height, bad)
+        records, poisoned = synthetic_records(self.target, self.n, self.p0, self.spread, self.rng, self.spp,
+                                              self.width * self.height, bad, self.bad_share)
+        self.injected += poisoned
+        return records
 
 
 def train_on_synthetic(guide, fit: Fit) -> list:
-    """``passes`` training passes of synthetic records through the training protocol (the first one
-    poisoned when ``fit.bad`` is set), then the freeze; returns the UpdateResults."""
+    """``passes`` training passes of synthetic records through the training protocol (the first one,
+    or every one with ``fit.bad_every_pass``, poisoned when ``fit.bad`` is set), then the freeze;
+    returns the UpdateResults."""
     image = np.ones((fit.height, fit.width, 3), np.float32)
     results = []
     for i in range(fit.passes):
         guide.observe_pass(image, fit.spp)
-        results.append(guide.update(fit.records(bad=fit.bad if i == 0 else None)))
+        results.append(guide.update(fit.records(bad=fit.bad if i == 0 or fit.bad_every_pass else None)))
     guide.end_training()
     return results
 

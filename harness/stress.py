@@ -1,0 +1,316 @@
+"""``python -m harness stress``: every registered method (or the named ones) against numerical stress
+cases, one pass/fail table with the counts behind each verdict.
+
+Record cases (a guide trained through its own ``update`` on synthetic records, the registry contract's
+fit of :mod:`harness.contract`, with a share of every pass poisoned): NaN, Inf, negative radiance,
+zero pdf and subnormal pdf at 1 %, radiance 1e30 at 0.1 %, a pass of nothing but NaN records, and a
+long training (``--long`` passes). Each must leave:
+
+* no NaN/Inf in the guide's state (every tensor and float array it holds, networks included),
+* a finite sampler: finite directions, pdf > 0 and finite, pdf(direction) finite, ∫pdf = 1 within 2 %
+  (the contract's MIS estimate of the integral from the guide's samples and uniform ones),
+* a finite image through the shared tracer,
+* every unusable record (NaN, Inf, zero pdf) counted in ``UpdateResult.rejected``: the guide may keep
+  negative, subnormal-pdf and huge records, but must not lose one silently.
+
+Scene cases (one small training + render cell through :func:`harness.runner.run_cell`): no emitter,
+delta-only surfaces, an environment light only, a single triangle, and an area light at 1e-6 and 1e6
+times its radiance. Each must finish without an exception, with a finite image, and (where a native
+reference exists) with a mean brightness within 10 % of the native reference's: the estimate is
+unbiased, so its image mean is close at any scale of the light.
+
+Writes ``<out>/table.md`` and ``<out>/table.csv`` (method x case: ``pass`` or ``FAIL``, with the
+counts); ``--quick`` runs a subset (the fast test suite uses it). Methods that do not train (PT) have
+no record cases ("–").
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from harness.backend import UserError, init
+from harness.runner import write_atomic
+
+RECORD_CASES = {  # name -> (kind, share of each pass, passes)
+    "nan-1%": ("nan", 0.01, 3), "inf-1%": ("inf", 0.01, 3), "negative-1%": ("negative", 0.01, 3),
+    "zero-pdf-1%": ("zero-pdf", 0.01, 3), "subnormal-pdf-1%": ("subnormal-pdf", 0.01, 3),
+    "huge-0.1%": ("huge", 0.001, 3), "all-nan-pass": ("nan", 1.0, 3), "long-training": (None, 0.0, 24),
+}
+UNUSABLE = {"nan", "inf", "zero-pdf"}  # no method can learn from these: each must be counted
+SCENE_CASES = ("no-emitter", "delta-only", "environment-only", "single-triangle", "light-1e-6", "light-1e6")
+QUICK = ("nan-1%", "all-nan-pass", "zero-pdf-1%", "no-emitter", "light-1e6")
+MEAN_TOLERANCE = 0.10
+
+
+@dataclasses.dataclass
+class Outcome:
+    passed: bool | None     # None: not applicable
+    detail: str
+
+
+# ---- guide state -------------------------------------------------------------------------------------
+def nonfinite_state(obj, path: str = "guide", depth: int = 0, seen=None) -> list[str]:
+    """Attribute paths of ``obj`` holding NaN/Inf: torch tensors and modules' parameters and buffers,
+    NumPy float arrays, Dr.Jit float arrays, recursively through attributes, lists, tuples and dicts."""
+    import torch
+    seen = set() if seen is None else seen
+    if id(obj) in seen or depth > 6:
+        return []
+    seen.add(id(obj))
+    bad = []
+    if isinstance(obj, torch.nn.Module):
+        for name, t in list(obj.named_parameters()) + list(obj.named_buffers()):
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                bad.append(f"{path}.{name}")
+        return bad
+    if isinstance(obj, torch.Tensor):
+        return [path] if obj.is_floating_point() and not bool(torch.isfinite(obj).all()) else []
+    if isinstance(obj, np.ndarray):
+        return [path] if obj.dtype.kind == "f" and not np.all(np.isfinite(obj)) else []
+    if type(obj).__module__.startswith("drjit"):
+        try:
+            a = np.asarray(obj)
+        except (TypeError, ValueError, RuntimeError):
+            return []
+        return [path] if a.dtype.kind == "f" and not np.all(np.isfinite(a)) else []
+    if isinstance(obj, dict):
+        items = obj.items()
+    elif isinstance(obj, (list, tuple)):
+        items = enumerate(obj)
+    elif hasattr(obj, "__dict__") and not isinstance(obj, type) and type(obj).__module__.split(".")[0] in (
+            "methods", "harness", "tests", "guides", "__main__"):
+        items = vars(obj).items()
+    else:
+        return []
+    for key, value in items:
+        if key in ("scene", "tracer", "analysis"):  # the scene is not the guide's state
+            continue
+        bad += nonfinite_state(value, f"{path}.{key}" if isinstance(key, str) else f"{path}[{key}]", depth + 1, seen)
+    return bad
+
+
+# ---- record cases ------------------------------------------------------------------------------------
+def record_case(method: str, case: str, long_passes: int = 24, factory: str | None = None) -> Outcome:
+    """One record case for registry method ``method`` (or the guide class ``factory``, "module:Class")."""
+    import methods
+    from harness import contract
+    from harness.tracer import Tracer, TracerConfig
+    kind, share, passes = RECORD_CASES[case]
+    if case == "long-training":
+        passes = long_passes
+    guide0 = methods.create(factory or method)
+    if not guide0.needs_training:
+        return Outcome(None, "does not train")
+    fit = contract.Fit(_box(), "two-lights", passes=passes, n=20_000, bad=kind, bad_share=share, bad_every_pass=True)
+    tracer = Tracer(fit.scene, TracerConfig(), guide0)
+    guide = tracer.guide
+    problems = []
+    try:
+        results = contract.train_on_synthetic(guide, fit)
+    except Exception as exc:  # noqa: BLE001 - a crash is the finding
+        return Outcome(False, f"update raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+    rejected = sum(r.rejected for r in results)
+    injected = fit.injected
+    counts = f"{injected} bad records, {rejected} rejected"
+    if kind in UNUSABLE and rejected < injected:
+        problems.append(f"only {rejected} of {injected} unusable records counted")
+    bad_state = nonfinite_state(guide)
+    if bad_state:
+        problems.append("non-finite state: " + ", ".join(bad_state[:3]))
+    problems += sampler_health(guide, fit)
+    image = tracer.render_pass(4, 11).image
+    if not np.all(np.isfinite(image)):
+        problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
+    return Outcome(not problems, "; ".join([counts] + problems))
+
+
+def sampler_health(guide, fit, n: int = 100_000) -> list[str]:
+    """Finite directions and pdfs at the fit's query, and ∫pdf = 1 within 2 %."""
+    import mitsuba as mi
+
+    from harness import contract
+    rng = np.random.default_rng(5)
+    u2 = mi.Point2f(rng.random((2, n)).astype(np.float32))
+    wo, pdf = guide.sample(contract.query(fit, n), u2, mi.Bool(True))
+    wo_np, pdf_np = np.array(wo, np.float64), np.array(pdf, np.float64)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    at_uniform = np.array(guide.pdf(contract.query(fit, n), mi.Vector3f(np.ascontiguousarray(d.T, np.float32)),
+                                    mi.Bool(True)), np.float64)
+    problems = []
+    if not (np.all(np.isfinite(wo_np)) and np.all(np.isfinite(pdf_np)) and np.all(pdf_np > 0)):
+        problems.append("sampler returned non-finite directions or pdf <= 0")
+    if not np.all(np.isfinite(at_uniform)) or np.any(at_uniform < 0):
+        problems.append("pdf non-finite or negative")
+    else:
+        ok = np.isfinite(pdf_np) & (pdf_np > 0)
+        integral = contract.pdf_integral(pdf_np[ok], at_uniform)
+        if not abs(integral - 1.0) < 0.02:
+            problems.append(f"∫pdf = {integral:.4f}")
+    return problems
+
+
+def _box():
+    from harness import scenes
+    return scenes.load("cornell-box", 8, 8)[0]
+
+
+# ---- scene cases -------------------------------------------------------------------------------------
+def _camera(mi, origin, target, w=24, h=16, fov=50):
+    return {"type": "perspective", "fov": fov,
+            "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb", "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 4}}
+
+
+def _room(mi, light_scale=1.0, light=True, bsdf=None):
+    grey = bsdf or {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.6}}
+    d = {"type": "scene", "sensor": _camera(mi, [0, 1, 3.5], [0, 1, 0]),
+         "floor": {"type": "rectangle", "bsdf": grey,
+                   "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(3)},
+         "back": {"type": "rectangle", "bsdf": grey,
+                  "to_world": mi.ScalarTransform4f().translate([0, 1, -1.5]).scale(3)},
+         "ball": {"type": "sphere", "center": [0.3, 0.5, 0], "radius": 0.5, "bsdf": grey}}
+    if light:
+        d["lamp"] = {"type": "rectangle",
+                     "to_world": mi.ScalarTransform4f().translate([0, 2.5, 0]).rotate([1, 0, 0], 90).scale(0.4),
+                     "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 8.0 * light_scale}}}
+    return d
+
+
+def scene_dict(mi, case: str) -> tuple[dict, float]:
+    """The case's Mitsuba scene dict and the factor its image is divided by before the mean check."""
+    if case == "no-emitter":
+        return _room(mi, light=False), 1.0
+    if case == "delta-only":
+        return _room(mi, bsdf={"type": "conductor"}), 1.0
+    if case == "environment-only":
+        d = _room(mi, light=False)
+        d["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}}
+        return d, 1.0
+    if case == "single-triangle":
+        return {"type": "scene", "sensor": _camera(mi, [0, 0, 3], [0, 0, 0]),
+                "tri": {"type": "obj", "filename": _triangle_obj(), "bsdf": {"type": "diffuse"}},
+                "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 1.0}}}, 1.0
+    if case in ("light-1e-6", "light-1e6"):
+        scale = 1e-6 if case == "light-1e-6" else 1e6
+        return _room(mi, light_scale=scale), scale
+    raise UserError(f"unknown stress scene case '{case}'")
+
+
+def _triangle_obj() -> str:
+    """One triangle as an OBJ file (Mitsuba has no triangle primitive), written once per process."""
+    import tempfile
+    path = os.path.join(tempfile.gettempdir(), f"guiding-stress-triangle-{os.getpid()}.obj")
+    if not os.path.exists(path):
+        with open(path, "w") as fh:
+            fh.write("v -1 -1 0\nv 1 -1 0\nv 0 1 0\nvn 0 0 1\nvn 0 0 1\nvn 0 0 1\nf 1//1 2//2 3//3\n")
+    return path
+
+
+def scene_case(method: str, case: str, overrides: dict | None = None, spec=None) -> Outcome:
+    mi = init()
+    from harness import config, runner
+    from harness.reference import render_native
+    d, scale = scene_dict(mi, case)
+    try:
+        scene = mi.load_dict(d)
+    except Exception as exc:  # noqa: BLE001
+        return Outcome(False, f"scene did not load: {exc}")
+    exp = _tiny_experiment()
+    spec = spec or config.MethodSpec(method, method, overrides or {})
+    ref = render_native(scene, 7, 256, progress=False)
+    try:
+        row, _, image = runner.run_cell(exp, scene, ref, spec, seed=3)
+    except Exception as exc:  # noqa: BLE001 - a crash is the finding
+        return Outcome(False, f"raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+    problems = []
+    if not np.all(np.isfinite(image)):
+        problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
+    mean_ref, mean_img = float(np.mean(ref)) / scale, float(np.mean(image)) / scale
+    if mean_ref > 0:
+        err = abs(mean_img / mean_ref - 1.0)
+        if not err < MEAN_TOLERANCE:
+            problems.append(f"image mean {mean_img:.4g} vs native {mean_ref:.4g} ({err:.1%})")
+    elif mean_img != 0:
+        problems.append(f"black scene rendered with mean {mean_img:.3g}")
+    lost = f"{row['n_nonfinite_samples']} non-finite samples"
+    return Outcome(not problems, "; ".join([lost] + problems))
+
+
+_EXP = None
+
+
+def _tiny_experiment():
+    global _EXP
+    if _EXP is None:
+        import tempfile
+
+        from harness import config
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "stress.yaml")
+            with open(path, "w") as fh:
+                fh.write("name: stress\nscenes: [cornell-box]\nmethods: [pt]\nbudget: {spp: 16}\nspp_per_pass: 4\n"
+                         "training_fraction: 0.5\nruns: 1\nwidth: 24\nheight: 16\n")
+            _EXP = config.load(path)
+    return _EXP
+
+
+# ---- the command -------------------------------------------------------------------------------------
+def run_stress(method_names=None, quick: bool = False, out: str | None = None, long_passes: int = 24,
+               factories: dict | None = None) -> str:
+    """Run every case for every method; write the table; returns the folder. ``factories`` maps extra
+    labels to guide classes as "module:Class" (tests: a deliberately fragile guide)."""
+    init()
+    import methods
+    from harness import config
+    names = list(method_names or methods.names())
+    unknown = [n for n in names if n not in methods.names()]
+    if unknown:
+        raise UserError(f"unknown method(s) {', '.join(unknown)}; registered: {', '.join(methods.names())}")
+    cases = [c for c in list(RECORD_CASES) + list(SCENE_CASES) if not quick or c in QUICK]
+    out = os.path.abspath(out or os.path.join(config.ROOT, "results", "stress"))
+    os.makedirs(out, exist_ok=True)
+    rows = []
+    entries = [(n, None) for n in names] + list((factories or {}).items())
+    for label, factory in entries:
+        for case in cases:
+            t0 = time.perf_counter()
+            try:
+                if case in RECORD_CASES:
+                    res = record_case(label, case, long_passes, factory=factory)
+                else:
+                    spec = config.MethodSpec(label, factory, {}) if factory is not None else None
+                    res = scene_case(label, case, spec=spec)
+            except Exception as exc:  # noqa: BLE001 - the table must show it, the sweep must go on
+                res = Outcome(False, f"raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+            rows.append({"method": label, "case": case, "passed": res.passed, "detail": res.detail,
+                         "seconds": time.perf_counter() - t0})
+            print(f"  {label:<12s} {case:<18s} {_verdict(res.passed):<5s} {res.detail}", flush=True)
+    write_table(out, rows, cases, [e[0] for e in entries])
+    return out
+
+
+def _verdict(passed) -> str:
+    return "–" if passed is None else ("pass" if passed else "FAIL")
+
+
+def write_table(out, rows, cases, labels) -> None:
+    import pandas as pd
+    df = pd.DataFrame(rows)
+    write_atomic(os.path.join(out, "table.csv"), df.to_csv(index=False))
+    lines = ["# Stress table", "", "| method | " + " | ".join(cases) + " |", "|---|" + "---|" * len(cases)]
+    for label in labels:
+        cells = []
+        for case in cases:
+            r = df[(df.method == label) & (df.case == case)]
+            cells.append(_verdict(r.passed.iloc[0]) if len(r) else "")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    failed = df[df.passed == False]  # noqa: E712 - None means not applicable
+    lines += ["", f"{int((df.passed == True).sum())} passed, {len(failed)} failed, "  # noqa: E712
+              f"{int(df.passed.isna().sum())} not applicable. Details (counts behind every verdict):", ""]
+    lines += [f"- {r.method} / {r.case}: {_verdict(r.passed)}: {r.detail}" for r in df.itertuples()]
+    write_atomic(os.path.join(out, "table.md"), "\n".join(lines) + "\n")
