@@ -54,7 +54,7 @@ def test_page_in_a_real_browser(page, tmp_path):
     from PIL import Image
     from playwright.sync_api import sync_playwright
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"])
         tab = browser.new_page(viewport={"width": 1200, "height": 900})
         errors = []
         tab.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
