@@ -251,21 +251,24 @@ def _time_memory_plot(runs, scene, methods, path) -> None:
         vals = np.nan_to_num(vals)
         ax_t.barh(methods, vals, left=left, label=label)
         left += vals
+    ax_t.set_xlim(0, max(float(left.max()), 1e-3) * 1.25)  # room for the legend right of the longest bar
     ax_t.set_xlabel("seconds per run (mean)")
     ax_t.invert_yaxis()
-    ax_t.legend(fontsize=8, loc="lower right")
+    ax_t.legend(fontsize=8, loc="upper right")
     ax_t.set_title("run-time split")
     y = np.arange(len(methods))
-    for k, (col, label) in enumerate((("peak_rss_training_mb", "training phase"),
-                                      ("peak_rss_render_mb", "guiding-only phase"))):
+    series = (("peak_rss_training_mb", "training phase"), ("peak_rss_render_mb", "guiding-only phase"),
+              ("peak_rss_mb", "whole run (runs from before the phase split)"))
+    for k, (col, label) in enumerate(series):
         vals = []
         for m in methods:
             gm = g[g.method == m]
+            if col == "peak_rss_mb":  # only where a run has no phase split
+                gm = gm[report._column(gm, "peak_rss_render_mb", float("nan")).isna()]
             v = report._column(gm, col, float("nan"))
-            if col == "peak_rss_render_mb" and not v.notna().any():
-                v = report._column(gm, "peak_rss_mb", float("nan"))  # runs from before the phase split
             vals.append(float(v.mean()) if v.notna().any() else 0.0)
-        ax_m.barh(y + (k - 0.5) * 0.4, vals, height=0.4, label=label)
+        if any(vals):
+            ax_m.barh(y + (k - 1) * 0.28, vals, height=0.28, label=label)
     ax_m.set_yticks(y, methods)
     ax_m.invert_yaxis()
     ax_m.set_xlabel("peak RSS, MB (mean over runs)")
