@@ -73,6 +73,8 @@ def summarize_budgets(folders) -> "pandas.DataFrame":
         runs, _ = collect_tables(folder)
         if runs.empty:
             continue
+        _, order = report._order(folder, runs)  # the config's method order, in every budget's rows
+        runs = runs.assign(_m=runs.method.map(order.index)).sort_values("_m", kind="stable")
         for (scene, method), g in runs.groupby(["scene", "method"], sort=False):
             rel = g["relmse"].astype(float).to_numpy()
             finite = rel[np.isfinite(rel)]
