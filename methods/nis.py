@@ -564,9 +564,10 @@ class NeuralImportanceSampling(TorchGuide):
                 "cache": 0}
 
     def time_ops(self, batch_sizes, repeats: int) -> list[dict]:
-        """ms per call: the guide's sampling (inverse pass) and density (forward pass) without gradient, and
-        a training step (density, loss, backward, Adam) on random inputs, on a fresh copy of this
-        configuration (the guide itself is not trained by it)."""
+        """ms per call: the guide's sampling (inverse pass) and density (forward pass) without gradient, the
+        training loss's forward (with its graph) and backward (forward + backward minus forward), and a
+        training step (density, loss, backward, clipping, Adam) on random inputs, plus sampling's µs per
+        query; on a fresh copy of this configuration (the guide itself is not trained by it)."""
         fresh = NeuralImportanceSampling(self.config)
         return fresh._time_ops(batch_sizes, repeats)
 
@@ -588,7 +589,16 @@ class NeuralImportanceSampling(TorchGuide):
                 with torch.inference_mode():
                     self.log_pdf_torch(self.flow.context_pre(ctx), wo)
 
-            rows.append(dict(batch=b, sample_ms=milliseconds_per_call(sample, repeats),
-                             density_ms=milliseconds_per_call(density, repeats),
+            def forward():  # the training loss with its graph: the density forward the backward needs
+                self.loss(batch)
+
+            def forward_backward():
+                self.optimizer.zero_grad(set_to_none=True)
+                self.loss(batch).backward()
+
+            fwd, sample_ms = milliseconds_per_call(forward, repeats), milliseconds_per_call(sample, repeats)
+            rows.append(dict(batch=b, sample_ms=sample_ms, sample_us_per_query=1e3 * sample_ms / b,
+                             density_ms=milliseconds_per_call(density, repeats), forward_ms=fwd,
+                             backward_ms=max(milliseconds_per_call(forward_backward, repeats) - fwd, 0.0),
                              train_step_ms=milliseconds_per_call(lambda: self.step(batch), repeats)))
         return rows

@@ -402,7 +402,8 @@ def test_time_ops_rows_leave_the_guide_untrained():
     g = methods.create("nis")
     before = [p.detach().clone() for p in g.flow.parameters()]
     rows = g.time_ops([256], repeats=1)
-    assert [r["batch"] for r in rows] == [256] and all(rows[0][k] > 0 for k in ("sample_ms", "density_ms", "train_step_ms"))
+    assert [r["batch"] for r in rows] == [256] and all(rows[0][k] > 0 for k in ("sample_ms", "density_ms", "forward_ms", "train_step_ms"))
+    assert rows[0]["backward_ms"] >= 0 and rows[0]["sample_us_per_query"] == pytest.approx(1e3 * rows[0]["sample_ms"] / 256)
     assert all(torch.equal(a, b) for a, b in zip(before, g.flow.parameters())) and g.stats["steps"] == 0
 
 
