@@ -216,7 +216,8 @@ def _apt_install(package: str, why: str, what: str, hint: str) -> int:
     import sys
     if hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("apt-get"):
         print(f"installing {package} ({why})", flush=True)
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.STDOUT}
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.STDOUT,
+                 "env": dict(os.environ, DEBIAN_FRONTEND="noninteractive")}  # never a debconf prompt in CI
         if subprocess.run(["apt-get", "install", "-y", "-q", package], **quiet).returncode != 0:
             subprocess.run(["apt-get", "update", "-q"], **quiet)
             if subprocess.run(["apt-get", "install", "-y", "-q", package], **quiet).returncode != 0:
