@@ -117,7 +117,8 @@ def _reference_path(folder, runs, scene, shape) -> str | None:
     cfg = _resolved(folder)
     given = ((cfg.get("metrics") or {}).get("references") or {}).get(scene)
     if given:
-        return given if os.path.isabs(given) else os.path.join(report_root(), given)
+        from harness import config
+        return given if os.path.isabs(given) else os.path.join(config.ROOT, given)
     g = runs[runs.scene == scene]
     depth = None
     for text in g.get("effective", []):
@@ -131,11 +132,6 @@ def _reference_path(folder, runs, scene, shape) -> str | None:
         return None
     path = reference.reference_path(scene, shape[1], shape[0], int(depth))
     return path if os.path.exists(path) else None
-
-
-def report_root() -> str:
-    from harness import config
-    return config.ROOT
 
 
 def _resolved(folder) -> dict:
@@ -355,8 +351,8 @@ def write_page(folder: str, runs, summary, scenes, methods, floors) -> str:
     budget = f"{runs['budget_kind'].iloc[0]} budget {runs['budget'].iloc[0]:g}"
     body = [f"<h1>{_esc(name)}: {len(methods)} methods, {_esc(budget)}</h1>",
             f"<p class='note'>{_esc(report.measured_on(runs))}; runs {runs['date'].min() if 'date' in runs else ''}"
-            f" – {runs['date'].max() if 'date' in runs else ''}; Mitsuba {_esc(_distinct(runs, 'mitsuba'))}, "
-            f"Dr.Jit {_esc(_distinct(runs, 'drjit'))}, Python {_esc(_distinct(runs, 'python'))}.</p>",
+            f" – {runs['date'].max() if 'date' in runs else ''}; Mitsuba {_esc(report.distinct_values(runs, 'mitsuba'))}, "
+            f"Dr.Jit {_esc(report.distinct_values(runs, 'drjit'))}, Python {_esc(report.distinct_values(runs, 'python'))}.</p>",
             "<p>Exposure <input type='range' id='exposure' min='%d' max='%d' step='1' value='0'> <span id='exposure-value'>"
             "</span> (shared by every image; hover an image to see the reference in its place, click to pin)</p>"
             % (EXPOSURE_STOPS[0], EXPOSURE_STOPS[-1])]
@@ -422,12 +418,6 @@ def write_page(folder: str, runs, summary, scenes, methods, floors) -> str:
     write_atomic(path, page)
     write_index(os.path.dirname(os.path.abspath(folder)))
     return path
-
-
-def _distinct(runs, col) -> str:
-    if col not in runs:
-        return "unknown"
-    return " + ".join(str(v) for v in dict.fromkeys(runs[col].dropna())) or "unknown"
 
 
 def write_index(results: str) -> str | None:

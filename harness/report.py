@@ -189,17 +189,21 @@ def _floor_line(scene, info) -> str:
 
 def measured_on(runs) -> str:
     """"measured on <device>, variant <variant>, commit <commit>" (+ the equal-time caveat)."""
-    def distinct(col):
-        if col not in runs:
-            return "unknown"
-        values = [str(v) for v in dict.fromkeys(runs[col].dropna())]
-        return " + ".join(values) if values else "unknown"
-    line = f"measured on {distinct('device')}, variant {distinct('variant')}, commit {distinct('commit')}"
+    line = (f"measured on {distinct_values(runs, 'device')}, variant {distinct_values(runs, 'variant')}, "
+            f"commit {distinct_values(runs, 'commit')}")
     if "dirty" in runs and runs["dirty"].map(lambda v: str(v).lower() == "true").any():
         line += " (with uncommitted changes)"
     if "budget_kind" in runs and (runs["budget_kind"] == "seconds").any():
         line += "; equal-time costs are those of this device"
     return line
+
+
+def distinct_values(runs, col) -> str:
+    """The distinct values of a provenance column joined by " + " ("unknown" when absent)."""
+    if col not in runs:
+        return "unknown"
+    values = [str(v) for v in dict.fromkeys(runs[col].dropna())]
+    return " + ".join(values) if values else "unknown"
 
 
 def _lost_text(r) -> str:

@@ -222,7 +222,9 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
         return Outcome(False, f"scene did not load: {exc}")
     exp = _tiny_experiment()
     spec = spec or config.MethodSpec(method, method, overrides or {})
-    ref = render_native(scene, 7, 256, progress=False)
+    if case not in _REFERENCES:  # one native reference per case, shared by every method
+        _REFERENCES[case] = render_native(scene, 7, 256, progress=False)
+    ref = _REFERENCES[case]
     try:
         row, _, image = runner.run_cell(exp, scene, ref, spec, seed=3)
     except Exception as exc:  # noqa: BLE001 - a crash is the finding
@@ -242,6 +244,7 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
 
 
 _EXP = None
+_REFERENCES: dict = {}
 
 
 def _tiny_experiment():

@@ -16,7 +16,7 @@ def test_quick_stress_table_fails_the_fragile_guide_and_passes_the_sound_ones(tm
     assert set(df.case) == set(stress.QUICK)
     verdict = {(r.method, r.case): r.passed for r in df.itertuples()}
     # the fragile guide turns NaN on NaN records and counts nothing
-    assert verdict[("fragile", "nan-1%")] is False or verdict[("fragile", "nan-1%")] == False  # noqa: E712
+    assert verdict[("fragile", "nan-1%")] == False  # noqa: E712
     detail = df[(df.method == "fragile") & (df.case == "nan-1%")].detail.iloc[0]
     assert "non-finite state" in detail and "unusable records counted" in detail
     # PT does not train: no record cases; its scene cases pass
