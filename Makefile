@@ -34,7 +34,7 @@ thresholds: $(STAMP)
 	$(PY) -m harness thresholds configs/ci.yaml $(if $(METHODS),--methods $(METHODS))
 
 stress: $(STAMP)
-	$(PY) -m harness stress $(if $(METHODS),--methods $(METHODS))
+	$(PY) -m harness stress --robustness $(if $(METHODS),--methods $(METHODS))
 
 bench: $(STAMP)
 	$(PY) -m harness bench tracer --scene cornell-box --width 320 --height 180 --spp 64

@@ -1,7 +1,9 @@
 """``python -m harness``: references, the tracer benchmark and the PT reproduction run.
 
 User errors (a missing scene, a bad spp, an unknown variant, ...) print one line ``error: ...`` on
-stderr and exit with status 2, before any work starts and without a traceback.
+stderr and exit with status 2, before any work starts and without a traceback. A results file that
+cannot be written once work has started (disk full, folder turned read-only) prints one line too and
+exits with status 1; the finished cells are kept and a rerun resumes.
 """
 from __future__ import annotations
 
@@ -115,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--quick", action="store_true", help="a subset of the cases (the fast test suite's)")
     st.add_argument("--long", type=_positive("--long"), default=24, help="passes of the long-training case")
     st.add_argument("--out", help="output folder (default results/stress)")
+    st.add_argument("--robustness", action="store_true", help="also the harness's own cases: 30+ bad inputs, "
+                    "SIGKILL and resume, corrupt cells, a read-only and a full disk (a few minutes)")
 
     rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
     rep.add_argument("folder")
@@ -158,7 +162,8 @@ def main(argv=None) -> int:
             return 0
         if args.command == "stress":
             from harness import stress
-            folder = stress.run_stress(args.methods, quick=args.quick, out=args.out, long_passes=args.long)
+            folder = stress.run_stress(args.methods, quick=args.quick, out=args.out, long_passes=args.long,
+                                       robustness=args.robustness)
             print(f"stress table: {folder}/table.md (.csv)")
             return 0
         if args.command == "report":
@@ -171,6 +176,13 @@ def main(argv=None) -> int:
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        from harness.runner import WRITE_ERRNOS
+        if exc.errno not in WRITE_ERRNOS:
+            raise
+        message = exc.strerror if exc.filename is None else f"cannot write {exc.filename}: {exc.strerror}"
+        print(f"error: {message}", file=sys.stderr)
+        return 1
     except ValueError as exc:  # config errors (unknown keys, bad values) are user errors too
         from methods.base import ConfigError
         if isinstance(exc, ConfigError):

@@ -189,13 +189,27 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
         width=cfg.get("width"), height=cfg.get("height"), scale=float(scale), spp_per_pass=spp_per_pass,
         tracer=dict(cfg.get("tracer") or {}), method_defaults=dict(cfg.get("method_defaults") or {}),
         reference_spp=_positive_int(metrics.get("reference_spp", 4096), "metrics.reference_spp", where),
-        checkpoints_spp=sorted(metrics.get("checkpoints_spp") or []),
-        checkpoints_seconds=sorted(metrics["checkpoints_seconds"] if metrics.get("checkpoints_seconds") is not None
-                                   else default_checkpoints_seconds(amount) if kind == "seconds" else []),
+        checkpoints_spp=_checkpoints(metrics, "checkpoints_spp", amount if kind == "spp" else None, where),
+        checkpoints_seconds=(_checkpoints(metrics, "checkpoints_seconds", amount if kind == "seconds" else None, where)
+                             if metrics.get("checkpoints_seconds") is not None
+                             else default_checkpoints_seconds(amount) if kind == "seconds" else []),
         references=refs, save_snapshots=bool(metrics.get("save_snapshots", False)), variant=cfg.get("variant"),
         source=os.path.abspath(path))
     _validate_components(exp, where)
     return exp
+
+
+def _checkpoints(metrics: dict, key: str, budget, where: str) -> list:
+    """The sorted checkpoint list ``metrics[key]``: positive numbers (whole spp), none past the budget."""
+    values = metrics.get(key) or []
+    whole = key == "checkpoints_spp"
+    if not isinstance(values, list) or not all(
+            isinstance(v, int if whole else (int, float)) and not isinstance(v, bool) and v > 0 for v in values):
+        raise UserError(f"'metrics.{key}' in {where} must be a list of positive {'integers' if whole else 'numbers'}, "
+                        f"got {values!r}")
+    if budget is not None and values and max(values) > budget:
+        raise UserError(f"'metrics.{key}' in {where} has {max(values)}, past the budget of {budget}")
+    return sorted(values)
 
 
 def default_checkpoints_seconds(budget: float, n: int = 10) -> list[float]:

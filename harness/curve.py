@@ -43,7 +43,16 @@ def load_all(config_path: str, kind: str, budgets, overrides: dict) -> list:
         raise UserError(f"a curve needs at least two different budgets, got {list(budgets)}")
     if "budget" in overrides:
         raise UserError("curve sets the budget itself (--spp / --seconds); do not pass --set budget=...")
-    return [(b, config.load(config_path, {**overrides, "budget": {kind: b}})) for b in values]
+    # each spp budget keeps the config's spp checkpoints that fit in it (time budgets have their own
+    # defaults per budget; explicit checkpoints_seconds past a budget are an error)
+    given = config.load(config_path, {**overrides, "budget": {kind: values[-1]}}).checkpoints_spp if kind == "spp" else []
+
+    def at(b):
+        if not given:
+            return {**overrides, "budget": {kind: b}}
+        metrics = {**overrides.get("metrics", {}), "checkpoints_spp": [c for c in given if c <= b]}
+        return {**overrides, "budget": {kind: b}, "metrics": metrics}
+    return [(b, config.load(config_path, at(b))) for b in values]
 
 
 def run_curve(config_path: str, kind: str, budgets, overrides: dict, out: str | None = None,

@@ -29,6 +29,7 @@ import os
 import numpy as np
 
 from harness import metrics, report
+from harness.images import atomic_file
 from harness.runner import write_atomic
 
 EXPOSURE_STOPS = (-2, -1, 0, 1, 2)   # relative to the automatic exposure, one PNG each
@@ -53,8 +54,8 @@ def auto_scale(reference: np.ndarray) -> float:
 
 def save_rgb(path: str, rgb8: np.ndarray) -> None:
     from PIL import Image
-    Image.fromarray(rgb8).save(path + ".tmp.png")
-    os.replace(path + ".tmp.png", path)
+    with atomic_file(path) as tmp:
+        Image.fromarray(rgb8).save(tmp, format="PNG")
 
 
 def relmse_map(y: np.ndarray, r: np.ndarray) -> np.ndarray:

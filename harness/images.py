@@ -1,6 +1,8 @@
 """EXR images with string metadata, written atomically (a killed write never leaves a partial file)."""
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -8,6 +10,32 @@ import tempfile
 import numpy as np
 
 META_KEY = "guiding_meta"
+TMP_PREFIX = ".tmp-"  # atomic writes go to a file named so, then are renamed; a resumed sweep removes leftovers
+
+
+@contextlib.contextmanager
+def atomic_file(path: str):
+    """Yield a temporary path beside ``path`` to write; rename it into place on success, delete it on
+    any failure (a full disk, an interrupt), so a reader never sees half a file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    try:
+        # no extension of its own: a glob for *.json or *.exr (a user's script, a resumed sweep) never sees it
+        fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, dir=folder)
+    except OSError as exc:  # name the file meant, not the temporary one
+        raise OSError(exc.errno, exc.strerror, path) from None
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            raise OSError(exc.errno, exc.strerror, path) from exc
+        raise
 
 
 def write_exr(path: str, image: np.ndarray, meta: dict | None = None) -> None:
@@ -19,18 +47,12 @@ def write_exr(path: str, image: np.ndarray, meta: dict | None = None) -> None:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     if meta is not None:
         header[META_KEY] = json.dumps(meta, sort_keys=True)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".exr", dir=folder)
-    os.close(fd)
-    try:
-        with OpenEXR.File(header, {"RGB": image}) as f:
+    with atomic_file(path) as tmp, OpenEXR.File(header, {"RGB": image}) as f:
+        try:
             f.write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        except RuntimeError as exc:  # OpenEXR reports a failed write as RuntimeError with the OS's text
+            code = errno.ENOSPC if "No space left" in str(exc) else errno.EIO
+            raise OSError(code, os.strerror(code), path) from exc
 
 
 def read_exr(path: str) -> tuple[np.ndarray, dict]:

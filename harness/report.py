@@ -38,6 +38,7 @@ import os
 import numpy as np
 
 from harness import metrics
+from harness.images import atomic_file
 from harness.runner import collect_tables, write_atomic
 
 MARKS = {0: "¹", 1: "²", 2: "³"}
@@ -472,7 +473,9 @@ def save_png(fig, path: str, tight: bool = True) -> str:
     import matplotlib.pyplot as plt
     if tight:
         fig.tight_layout()
-    fig.savefig(path + ".tmp.png", dpi=100)
-    plt.close(fig)
-    os.replace(path + ".tmp.png", path)
+    try:
+        with atomic_file(path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
+    finally:
+        plt.close(fig)
     return path

@@ -31,10 +31,17 @@ own bytes, ``Guide.memory``, at the end of each).
 **Store**: ``results/<experiment>/cells/<key>.json``, one file per finished cell written atomically,
 keyed by a hash of everything that affects its result; a rerun skips existing cells, so a sweep killed
 at any moment resumes where it stopped. ``runs.csv`` and ``convergence.csv`` are rebuilt from the cells.
+A cell file that does not parse or does not describe its own key (a disk error, a hand edit) is
+reported with a warning and recomputed; the temporary files a killed process leaves behind (every
+write goes to a ``.tmp-*`` file first and is renamed into place) are removed on resume. One sweep at a
+time writes to a folder: a second one fails at once (an advisory lock, released even on SIGKILL).
+A write that fails mid-sweep (disk full, read-only folder) stops the sweep with one error line
+(:class:`WriteError`), keeping every finished cell and leaving no partial file.
 """
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import sys
@@ -45,25 +52,25 @@ import numpy as np
 
 from harness import backend, config as config_mod
 from harness.backend import UserError
+from harness.images import TMP_PREFIX, atomic_file  # every atomic write goes through a .tmp- file
 
 WARMUP_SEED = 0xFFFF0000  # never a run's pass seed
 
 
+# what a full disk, a read-only or revoked folder and a failing device raise on write
+WRITE_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT, errno.EFBIG, errno.EIO}
+
+
+class WriteError(OSError):
+    """A results file could not be written (disk full, read-only folder): the CLI prints one line."""
+
+
 # ---- small utilities --------------------------------------------------------------------------------
 def write_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_file(path) as tmp, open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def _reset_peak_rss() -> None:
@@ -506,7 +513,13 @@ def prepare(exp, out: str):
         w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
         given = exp.references.get(desc["name"]) or exp.references.get(spec)
         if given:
-            image, _ = read_exr(given)
+            try:
+                image, _ = read_exr(given)
+            except Exception as exc:  # noqa: BLE001 - OpenEXR raises RuntimeError for any unreadable file
+                raise UserError(f"reference {given} cannot be read as an EXR image: {str(exc).splitlines()[0]}") from None
+            bad = int(np.count_nonzero(~np.isfinite(image)))
+            if bad:
+                raise UserError(f"reference {given} has {bad} non-finite values (NaN/Inf): relMSE against it is undefined")
             if image.shape[:2] != (h, w):
                 raise UserError(f"reference {given} is {image.shape[1]}x{image.shape[0]}, scene '{desc['name']}' "
                                 f"renders {w}x{h}")
@@ -514,17 +527,90 @@ def prepare(exp, out: str):
     return loaded
 
 
+def read_cell(path: str, key: str | None = None) -> tuple[dict | None, str]:
+    """(the cell, "") or (None, why it is unusable): a cell file must parse as JSON and hold a row for
+    its own key with a relMSE and a convergence list."""
+    try:
+        with open(path) as fh:
+            cell = json.load(fh)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return None, f"unreadable ({type(exc).__name__}: {str(exc)[:80]})"
+    if not isinstance(cell, dict) or not isinstance(cell.get("row"), dict) or not isinstance(cell.get("convergence"), list):
+        return None, "not a cell (no row or convergence)"
+    row = cell["row"]
+    if key is not None and row.get("cell") != key:
+        return None, f"holds cell {row.get('cell')!r}, not {key}"
+    if not isinstance(row.get("relmse"), (int, float)) or "status" not in row:
+        return None, "its row has no relmse or status"
+    return cell, ""
+
+
+def remove_partial_files(out: str) -> int:
+    """Delete the ``.tmp-*`` files an interrupted process left in the experiment folder; their count."""
+    n = 0
+    for folder, _, files in os.walk(out):
+        for name in files:
+            if name.startswith(TMP_PREFIX):
+                os.unlink(os.path.join(folder, name))
+                n += 1
+    return n
+
+
+class _SweepLock:
+    """An exclusive advisory lock on ``<out>/.lock`` for the sweep's lifetime (the kernel drops it when
+    the process dies, so a killed sweep never blocks its resume)."""
+
+    def __init__(self, out: str):
+        self.path = os.path.join(out, ".lock")
+        self.fh = None
+
+    def __enter__(self):
+        import fcntl
+        open(self.path, "a").close()  # held open read-only: a file open for writing would keep the
+        self.fh = open(self.path)       # folder's file system from being remounted, and flock needs no write
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.fh.close()
+            raise UserError(f"another sweep is writing to {os.path.dirname(self.path)}; wait for it or use --out") from None
+        return self
+
+    def __exit__(self, *exc):
+        self.fh.close()
+
+
 def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
-    """Run (or resume) every cell of ``exp``; returns the experiment folder."""
+    """Run (or resume) every cell of ``exp``; returns the experiment folder. A failed write raises
+    :class:`WriteError` naming the file; the cells finished before it are kept."""
+    out = os.path.abspath(out or os.path.join(config_mod.ROOT, "results", exp.name))
+    try:
+        return _run_experiment(exp, out, quiet)
+    except WriteError:
+        raise
+    except OSError as exc:
+        if exc.errno in WRITE_ERRNOS:
+            raise WriteError(exc.errno, f"cannot write {exc.filename or out}: {exc.strerror}; the finished cells "
+                             f"are kept, rerun to resume") from None
+        raise
+
+
+def _run_experiment(exp, out: str, quiet: bool) -> str:
+    backend.init(exp.variant)
+    loaded = prepare(exp, out)
+    os.makedirs(os.path.join(out, "cells"), exist_ok=True)
+    with _SweepLock(out):
+        return _sweep(exp, out, quiet, loaded)
+
+
+def _sweep(exp, out: str, quiet: bool, loaded) -> str:
     from tqdm import tqdm
 
     from harness import reference
     from harness.images import read_exr, write_exr
     from harness.tracer import TracerConfig
-    backend.init(exp.variant)
-    out = os.path.abspath(out or os.path.join(config_mod.ROOT, "results", exp.name))
-    loaded = prepare(exp, out)
-    os.makedirs(os.path.join(out, "cells"), exist_ok=True)
+    partial = remove_partial_files(out)
+    if partial:
+        print(f"warning: removed {partial} partial file(s) left by an interrupted run in {out}", file=sys.stderr)
     import yaml
     write_atomic(os.path.join(out, "config.resolved.yaml"), yaml.safe_dump(exp.resolved(), sort_keys=False))
     max_depth = TracerConfig.from_dict(exp.tracer).max_depth
@@ -536,7 +622,7 @@ def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
             for run, seed in enumerate(exp.seeds()):
                 key = config_mod.cell_key(exp, desc["key"], m, seed, overrides)
                 cells.append((spec, scene, desc, given, m, run, seed, key))
-    todo = [c for c in cells if not os.path.exists(os.path.join(out, "cells", f"{c[-1]}.json"))]
+    todo = [c for c in cells if not _cell_done(out, c[-1])]
     if not quiet:
         print(f"{exp.name}: {len(cells)} cells, {len(cells) - len(todo)} done, {len(todo)} to run -> {out}", flush=True)
     refs = {}
@@ -585,18 +671,33 @@ def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
     return out
 
 
+def _cell_done(out: str, key: str) -> bool:
+    path = os.path.join(out, "cells", f"{key}.json")
+    if not os.path.exists(path):
+        return False
+    cell, why = read_cell(path, key)
+    if cell is None:
+        print(f"warning: cell file {path} is {why}; recomputing it", file=sys.stderr)
+    return cell is not None
+
+
 def collect_tables(out: str, keys: list[str] | None = None) -> tuple:
-    """Rebuild runs.csv and convergence.csv from the cell files (only ``keys`` if given)."""
+    """Rebuild runs.csv and convergence.csv from the cell files (only ``keys`` if given); a corrupt
+    cell file is left out with a warning (a rerun of the sweep recomputes it)."""
     import pandas as pd
     folder = os.path.join(out, "cells")
-    names = [f"{k}.json" for k in keys] if keys is not None else sorted(f for f in os.listdir(folder) if f.endswith(".json"))
+    names = [f"{k}.json" for k in keys] if keys is not None else sorted(
+        f for f in os.listdir(folder) if f.endswith(".json") and not f.startswith(TMP_PREFIX))
     rows, conv = [], []
     for name in names:
         path = os.path.join(folder, name)
         if not os.path.exists(path):
             continue
-        with open(path) as fh:
-            cell = json.load(fh)
+        cell, why = read_cell(path, name[:-len(".json")] if keys is not None else None)
+        if cell is None:
+            print(f"warning: cell file {path} is {why}; left out of the tables (rerun the sweep to recompute it)",
+                  file=sys.stderr)
+            continue
         rows.append(cell["row"])
         for c in cell["convergence"]:
             conv.append({"scene": cell["row"]["scene"], "method": cell["row"]["method"], "seed": cell["row"]["seed"],

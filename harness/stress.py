@@ -21,7 +21,8 @@ unbiased, so its image mean is close at any scale of the light.
 
 Writes ``<out>/table.md`` and ``<out>/table.csv`` (method x case: ``pass`` or ``FAIL``, with the
 counts); ``--quick`` runs a subset (the fast test suite uses it). Methods that do not train (PT) have
-no record cases ("–").
+no record cases ("–"). ``--robustness`` adds a section for the harness itself (:mod:`harness.robust`:
+bad inputs through the CLI, a sweep killed and resumed, corrupt cell files, a failing disk).
 """
 from __future__ import annotations
 
@@ -264,9 +265,11 @@ def _tiny_experiment():
 
 # ---- the command -------------------------------------------------------------------------------------
 def run_stress(method_names=None, quick: bool = False, out: str | None = None, long_passes: int = 24,
-               factories: dict | None = None) -> str:
+               factories: dict | None = None, robustness: bool = False) -> str:
     """Run every case for every method; write the table; returns the folder. ``factories`` maps extra
-    labels to guide classes as "module:Class" (tests: a deliberately fragile guide)."""
+    labels to guide classes as "module:Class" (tests: a deliberately fragile guide). ``robustness``
+    adds the harness's own cases (:mod:`harness.robust`: bad inputs, SIGKILL and resume, corrupt cells,
+    a read-only or full disk), one row each, independent of the methods."""
     init()
     import methods
     from harness import config
@@ -293,15 +296,33 @@ def run_stress(method_names=None, quick: bool = False, out: str | None = None, l
             rows.append({"method": label, "case": case, "passed": res.passed, "detail": res.detail,
                          "seconds": time.perf_counter() - t0})
             print(f"  {label:<12s} {case:<18s} {_verdict(res.passed):<5s} {res.detail}", flush=True)
-    write_table(out, rows, cases, [e[0] for e in entries])
+    robust_rows, bad_input_rows = (_robustness() if robustness else ([], []))
+    write_table(out, rows, cases, [e[0] for e in entries], robust_rows, bad_input_rows)
     return out
+
+
+def _robustness() -> tuple[list[dict], list[dict]]:
+    from harness import robust
+    rows, inputs = [], []
+    for case in robust.ROBUSTNESS_CASES:
+        t0 = time.perf_counter()
+        try:
+            if case == "bad-inputs":
+                res, inputs = robust.case_bad_inputs()
+            else:
+                res = robust.ROBUSTNESS_CASES[case]()
+        except Exception as exc:  # noqa: BLE001 - the table must show it
+            res = Outcome(False, f"raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+        rows.append({"case": case, "passed": res.passed, "detail": res.detail, "seconds": time.perf_counter() - t0})
+        print(f"  {'harness':<12s} {case:<18s} {_verdict(res.passed):<5s} {res.detail}", flush=True)
+    return rows, inputs
 
 
 def _verdict(passed) -> str:
     return "–" if passed is None else ("pass" if passed else "FAIL")
 
 
-def write_table(out, rows, cases, labels) -> None:
+def write_table(out, rows, cases, labels, robust_rows=(), bad_input_rows=()) -> None:
     import pandas as pd
     df = pd.DataFrame(rows)
     write_atomic(os.path.join(out, "table.csv"), df.to_csv(index=False))
@@ -316,4 +337,12 @@ def write_table(out, rows, cases, labels) -> None:
     lines += ["", f"{int((df.passed == True).sum())} passed, {len(failed)} failed, "  # noqa: E712
               f"{int(df.passed.isna().sum())} not applicable. Details (counts behind every verdict):", ""]
     lines += [f"- {r.method} / {r.case}: {_verdict(r.passed)}: {r.detail}" for r in df.itertuples()]
+    if robust_rows:
+        lines += ["", "## The harness itself (harness/robust.py)", "", "| case | verdict | counts |", "|---|---|---|"]
+        lines += [f"| {r['case']} | {_verdict(r['passed'])} | {r['detail']} |" for r in robust_rows]
+        write_atomic(os.path.join(out, "robustness.csv"), pd.DataFrame(list(robust_rows)).to_csv(index=False))
+    if bad_input_rows:
+        lines += ["", "Bad inputs (exit status, the one stderr line):", ""]
+        lines += [f"- {r['input']}: {r['status']} `{r['message']}`" + (f" **{r['problem']}**" if r["problem"] else "")
+                  for r in bad_input_rows]
     write_atomic(os.path.join(out, "table.md"), "\n".join(lines) + "\n")

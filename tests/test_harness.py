@@ -59,6 +59,8 @@ def test_every_shipped_config_loads():
     ("tracer: {max_bounces: 4}\n", "unknown key 'max_bounces'"),
     ("methods: [{method: pt, config: {alpha: 2}}]\n", "unknown key 'alpha'"),
     ("preset: fancy\n", "unknown preset 'fancy'"),
+    ("metrics: {checkpoints_spp: [8, 999]}\n", "has 999, past the budget of 16"),
+    ("metrics: {checkpoints_spp: [4.5]}\n", "list of positive integers"),
 ])
 def test_bad_configs_fail_before_any_work(tmp_path, edit, needle):
     path = write(tmp_path, BASE + edit)
