@@ -65,7 +65,19 @@ def query_point(scene) -> np.ndarray:
     return (np.array(box.min, np.float64).ravel() + np.array(box.max, np.float64).ravel()) / 2
 
 
-BAD_VALUES = {"nan": np.nan, "inf": np.inf, "negative": -5.0, "zero-pdf": None, "huge": 1e30, "subnormal-pdf": 1e-40}
+BAD_VALUES = {"nan": np.nan, "inf": np.inf, "negative": -5.0, "zero-pdf": None, "huge": 1e30, "subnormal-pdf": 1e-40,
+              "seam-pole": "directions"}
+
+
+def seam_pole_directions(n: int, rng) -> np.ndarray:
+    """(n, 3) unit directions where spherical parametrisations are singular or wrap, for every axis
+    convention at once: the six poles (±x, ±y, ±z exactly) and directions with one coordinate exactly
+    0 (the azimuth seams and the equators of z-up, y-up and x-up maps)."""
+    poles = np.concatenate([np.eye(3), -np.eye(3)])
+    d = rng.normal(size=(n, 3))
+    d[np.arange(n), rng.integers(0, 3, n)] = 0.0
+    d[: n // 3] = poles[rng.integers(0, 6, n // 3)]
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, bad: str | None = None,
@@ -75,7 +87,8 @@ def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, ba
     pdfs were both uniform (pdf_bsdf = pdf_guide = 1/(4 pi)), the path ending at the next vertex (so
     Li = next_Le, no smooth next vertex, no NEE sample). ``bad`` poisons a share (``bad_share``, a
     fifth by default) of the records for robustness checks: NaN, Inf or 1e30 in Li and the pdf, a
-    negative Li, a zero pdf, or a subnormal float32 pdf (1e-40). Returns (records, number poisoned)."""
+    negative Li, a zero pdf, a subnormal float32 pdf (1e-40), or (``seam-pole``, valid records) a
+    direction exactly on a pole or seam (:func:`seam_pole_directions`). Returns (records, number poisoned)."""
     wo = rng.normal(size=(n, 3))
     wo /= np.linalg.norm(wo, axis=1, keepdims=True)
     Li = np.repeat(target(wo)[:, None], 3, axis=1)
@@ -84,7 +97,10 @@ def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, ba
     if bad is not None:
         sel = rng.random(n) < bad_share
         value = BAD_VALUES[bad]
-        if value is None:
+        if bad == "seam-pole":
+            wo[sel] = seam_pole_directions(int(sel.sum()), rng)
+            Li[sel] = target(wo[sel])[:, None]
+        elif value is None:
             pdf[sel] = 0.0
         elif bad == "subnormal-pdf":
             pdf[sel] = value

@@ -13,11 +13,21 @@ long training (``--long`` passes). Each must leave:
 * every unusable record (NaN, Inf, zero pdf) counted in ``UpdateResult.rejected``: the guide may keep
   negative, subnormal-pdf and huge records, but must not lose one silently.
 
+``seam-pole`` gives a fifth of the records a direction exactly on a pole or an azimuth seam of every
+axis convention, and also checks the pdf at such directions and samples drawn from the corners and
+the middle of the unit square (u2 = 0, 1/2, 1 - 2^-24). ``max-lr-long`` is the long training at every
+learning rate at the maximum its config accepts (``GuideConfig.MAX_LEARNING_RATES``; "–" for methods
+without one).
+
 Scene cases (one small training + render cell through :func:`harness.runner.run_cell`): no emitter,
-delta-only surfaces, an environment light only, a single triangle, and an area light at 1e-6 and 1e6
-times its radiance. Each must finish without an exception, with a finite image, and (where a native
-reference exists) with a mean brightness within 10 % of the native reference's: the estimate is
-unbiased, so its image mean is close at any scale of the light.
+delta-only surfaces, an environment light only, a single triangle, an area light at 1e-6 and 1e6
+times its radiance, a sun of 1e-4 sr in an environment map, an area light of 1e-6 of the scene's
+surface area, the scene scaled to 1e-3 and 1e4 units and moved 1e4 units from the origin, and a camera
+that sees every surface at a grazing angle. Each must finish without an exception, with a finite
+image, and (where the native reference is not black) unbiased: its image mean within
+:data:`Z_MAX` standard errors of the native reference's, the error estimated from the per-pixel
+differences (pixels are independent given the guide, and each pass is unbiased given the guide
+before it, so the mean's variance is the pixel variance over the pixel count).
 
 Writes ``<out>/table.md`` and ``<out>/table.csv`` (method x case: ``pass`` or ``FAIL``, with the
 counts); ``--quick`` runs a subset (the fast test suite uses it). Methods that do not train (PT) have
@@ -38,12 +48,14 @@ from harness.runner import write_atomic
 RECORD_CASES = {  # name -> (kind, share of each pass, passes)
     "nan-1%": ("nan", 0.01, 3), "inf-1%": ("inf", 0.01, 3), "negative-1%": ("negative", 0.01, 3),
     "zero-pdf-1%": ("zero-pdf", 0.01, 3), "subnormal-pdf-1%": ("subnormal-pdf", 0.01, 3),
-    "huge-0.1%": ("huge", 0.001, 3), "all-nan-pass": ("nan", 1.0, 3), "long-training": (None, 0.0, 24),
+    "huge-0.1%": ("huge", 0.001, 3), "all-nan-pass": ("nan", 1.0, 3), "seam-pole": ("seam-pole", 0.2, 3),
+    "long-training": (None, 0.0, 24), "max-lr-long": (None, 0.0, 24),
 }
 UNUSABLE = {"nan", "inf", "zero-pdf"}  # no method can learn from these: each must be counted
-SCENE_CASES = ("no-emitter", "delta-only", "environment-only", "single-triangle", "light-1e-6", "light-1e6")
+SCENE_CASES = ("no-emitter", "delta-only", "environment-only", "single-triangle", "light-1e-6", "light-1e6",
+               "sun-1e-4sr", "tiny-light", "scale-1e-3", "scale-1e4", "far-from-origin", "grazing-camera")
 QUICK = ("nan-1%", "all-nan-pass", "zero-pdf-1%", "no-emitter", "light-1e6")
-MEAN_TOLERANCE = 0.10
+Z_MAX = 3.0  # unbiasedness: |image mean - reference mean| within 3 standard errors
 
 
 @dataclasses.dataclass
@@ -100,11 +112,16 @@ def record_case(method: str, case: str, long_passes: int = 24, factory: str | No
     from harness import contract
     from harness.tracer import Tracer, TracerConfig
     kind, share, passes = RECORD_CASES[case]
-    if case == "long-training":
+    if case in ("long-training", "max-lr-long"):
         passes = long_passes
     guide0 = methods.create(factory or method)
     if not guide0.needs_training:
         return Outcome(None, "does not train")
+    rates = dict(getattr(guide0.config, "MAX_LEARNING_RATES", {}) or {})
+    if case == "max-lr-long":
+        if not rates:
+            return Outcome(None, "has no learning rate")
+        guide0 = methods.create(factory or method, rates)
     fit = contract.Fit(_box(), "two-lights", passes=passes, n=20_000, bad=kind, bad_share=share, bad_every_pass=True)
     tracer = Tracer(fit.scene, TracerConfig(), guide0)
     guide = tracer.guide
@@ -116,12 +133,18 @@ def record_case(method: str, case: str, long_passes: int = 24, factory: str | No
     rejected = sum(r.rejected for r in results)
     injected = fit.injected
     counts = f"{injected} bad records, {rejected} rejected"
+    if case == "seam-pole":
+        counts = f"{injected} records on poles/seams, {rejected} rejected"
+    elif case == "max-lr-long":
+        counts = f"{passes} passes at " + ", ".join(f"{k} {v:g}" for k, v in rates.items())
     if kind in UNUSABLE and rejected < injected:
         problems.append(f"only {rejected} of {injected} unusable records counted")
     bad_state = nonfinite_state(guide)
     if bad_state:
         problems.append("non-finite state: " + ", ".join(bad_state[:3]))
     problems += sampler_health(guide, fit)
+    if case == "seam-pole":
+        problems += seam_pole_health(guide, fit)
     image = tracer.render_pass(4, 11).image
     if not np.all(np.isfinite(image)):
         problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
@@ -154,31 +177,96 @@ def sampler_health(guide, fit, n: int = 100_000) -> list[str]:
     return problems
 
 
+def seam_pole_health(guide, fit) -> list[str]:
+    """Finite, non-negative pdfs at directions exactly on poles and seams; finite unit directions with
+    a finite positive pdf from u2 at the corners, edges and middle of the unit square."""
+    import mitsuba as mi
+
+    from harness import contract
+    d = contract.seam_pole_directions(3000, np.random.default_rng(9))
+    d = np.concatenate([np.concatenate([np.eye(3), -np.eye(3)]), d])
+    at = np.array(guide.pdf(contract.query(fit, len(d)), mi.Vector3f(np.ascontiguousarray(d.T, np.float32)),
+                            mi.Bool(True)), np.float64)
+    problems = []
+    if not (np.all(np.isfinite(at)) and np.all(at >= 0)):
+        problems.append(f"pdf non-finite or negative at {int(np.sum(~(np.isfinite(at) & (at >= 0))))} pole/seam directions")
+    edge = np.array([0.0, 0.5, 1.0 - 2.0 ** -24], np.float32)
+    u = np.array(np.meshgrid(edge, edge)).reshape(2, -1)
+    wo, pdf = guide.sample(contract.query(fit, u.shape[1]), mi.Point2f(u), mi.Bool(True))
+    wo, pdf = np.array(wo, np.float64), np.array(pdf, np.float64)
+    norm = np.linalg.norm(wo, axis=0)
+    if not (np.all(np.isfinite(wo)) and np.all(np.abs(norm - 1) < 1e-4) and np.all(np.isfinite(pdf)) and np.all(pdf > 0)):
+        problems.append("u2 on the square's corners/edges gave a non-finite or non-unit direction or pdf <= 0")
+    return problems
+
+
 def _box():
     from harness import scenes
     return scenes.load("cornell-box", 8, 8)[0]
 
 
 # ---- scene cases -------------------------------------------------------------------------------------
-def _camera(mi, origin, target, w=24, h=16, fov=50):
-    return {"type": "perspective", "fov": fov,
+def _camera(mi, origin, target, w=24, h=16, fov=50, units=1.0):
+    """``units``: the scene's scale, applied to the clip planes as a user of a scaled scene would."""
+    return {"type": "perspective", "fov": fov, "near_clip": 1e-2 * units, "far_clip": 1e4 * units,
             "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 1, 0]),
             "film": {"type": "hdrfilm", "width": w, "height": h, "pixel_format": "rgb", "rfilter": {"type": "box"}},
             "sampler": {"type": "independent", "sample_count": 4}}
 
 
-def _room(mi, light_scale=1.0, light=True, bsdf=None):
+ROOM_AREA = 2 * 36.0 + np.pi  # floor and back wall (6 x 6 each) and the ball (radius 0.5)
+LAMP_HALF = 0.4                # the lamp is a square of side 0.8
+
+
+def _room(mi, light_scale=1.0, light=True, bsdf=None, lamp_half=LAMP_HALF, xform=None, units=1.0):
+    """A floor, a back wall, a ball and a square lamp above them; ``xform`` moves and scales all of it
+    (camera included; ``units`` its scale, for the clip planes), ``lamp_half`` resizes the lamp."""
+    T = xform or mi.ScalarTransform4f()
     grey = bsdf or {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.6}}
-    d = {"type": "scene", "sensor": _camera(mi, [0, 1, 3.5], [0, 1, 0]),
-         "floor": {"type": "rectangle", "bsdf": grey,
-                   "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(3)},
-         "back": {"type": "rectangle", "bsdf": grey,
-                  "to_world": mi.ScalarTransform4f().translate([0, 1, -1.5]).scale(3)},
-         "ball": {"type": "sphere", "center": [0.3, 0.5, 0], "radius": 0.5, "bsdf": grey}}
+    origin, target = T @ mi.ScalarPoint3f(0, 1, 3.5), T @ mi.ScalarPoint3f(0, 1, 0)
+    d = {"type": "scene", "sensor": _camera(mi, list(origin), list(target), units=units),
+         "floor": {"type": "rectangle", "bsdf": grey, "to_world": T @ mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(3)},
+         "back": {"type": "rectangle", "bsdf": grey, "to_world": T @ mi.ScalarTransform4f().translate([0, 1, -1.5]).scale(3)},
+         "ball": {"type": "sphere", "bsdf": grey, "to_world": T @ mi.ScalarTransform4f().translate([0.3, 0.5, 0]).scale(0.5)}}
     if light:
         d["lamp"] = {"type": "rectangle",
-                     "to_world": mi.ScalarTransform4f().translate([0, 2.5, 0]).rotate([1, 0, 0], 90).scale(0.4),
-                     "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 8.0 * light_scale}}}
+                     "to_world": T @ mi.ScalarTransform4f().translate([0, 2.5, 0]).rotate([1, 0, 0], 90).scale(float(lamp_half)),
+                     "emitter": {"type": "area", "radiance": {"type": "rgb", "value": float(8.0 * light_scale)}}}
+    return d
+
+
+SUN_SR = 1e-4
+
+
+def sun_envmap(mi, height: int = 1024, sun_theta: float = 0.7, sky: float = 0.2, sun_irradiance: float = 5.0):
+    """An equirectangular sky of constant radiance with a sun disk of about :data:`SUN_SR` sr at
+    ``sun_theta`` from the zenith (+y); returns (the envmap dict, the disk's exact solid angle in
+    texels). The sun's radiance is set so that its irradiance (normal incidence) is ``sun_irradiance``."""
+    w = 2 * height
+    theta = (np.arange(height) + 0.5) / height * np.pi
+    phi = (np.arange(w) + 0.5) / w * 2 * np.pi
+    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
+    dirs = np.stack([st * np.cos(phi)[None], np.broadcast_to(ct, (height, w)), st * np.sin(phi)[None]], -1)
+    centre = np.array([np.sin(sun_theta), np.cos(sun_theta), 0.0])
+    radius = np.arccos(1 - SUN_SR / (2 * np.pi))  # the cap of SUN_SR sr
+    disk = dirs @ centre > np.cos(radius)
+    texel_sr = (2 * np.pi / w) * (np.cos(np.arange(height) * np.pi / height) - np.cos((np.arange(height) + 1) * np.pi / height))
+    solid_angle = float((disk * texel_sr[:, None]).sum())
+    image = np.full((height, w, 3), sky, np.float32)
+    image[disk] = sun_irradiance / solid_angle
+    return {"type": "envmap", "bitmap": mi.Bitmap(image)}, solid_angle
+
+
+def _grazing(mi):
+    """A floor and a side wall, both seen only at grazing angles: the camera sits 2 mm above the floor
+    and 1 cm from the wall's plane, looking along both; the lamp hangs above."""
+    grey = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.6}}
+    d = {"type": "scene", "sensor": _camera(mi, [-0.99, 0.002, 3.0], [-0.97, -0.001, -3.0], fov=30),
+         "floor": {"type": "rectangle", "bsdf": grey, "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(4)},
+         "wall": {"type": "rectangle", "bsdf": grey,
+                  "to_world": mi.ScalarTransform4f().translate([-1, 1, 0]).rotate([0, 1, 0], 90).scale(4)},
+         "lamp": {"type": "rectangle", "to_world": mi.ScalarTransform4f().translate([0, 2.5, 0]).rotate([1, 0, 0], 90).scale(0.4),
+                  "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 8.0}}}}
     return d
 
 
@@ -199,6 +287,20 @@ def scene_dict(mi, case: str) -> tuple[dict, float]:
     if case in ("light-1e-6", "light-1e6"):
         scale = 1e-6 if case == "light-1e-6" else 1e6
         return _room(mi, light_scale=scale), scale
+    if case == "sun-1e-4sr":
+        d = _room(mi, light=False)
+        d["sky"] = sun_envmap(mi)[0]
+        return d, 1.0
+    if case == "tiny-light":  # 1e-6 of the surface area, as bright in total as the default lamp
+        half = 0.5 * np.sqrt(1e-6 * ROOM_AREA)
+        return _room(mi, light_scale=(LAMP_HALF / half) ** 2, lamp_half=half), 1.0
+    if case in ("scale-1e-3", "scale-1e4"):
+        k = 1e-3 if case == "scale-1e-3" else 1e4
+        return _room(mi, xform=mi.ScalarTransform4f().scale(k), units=k), 1.0
+    if case == "far-from-origin":
+        return _room(mi, xform=mi.ScalarTransform4f().translate([1e4, 1e4, -1e4])), 1.0
+    if case == "grazing-camera":
+        return _grazing(mi), 1.0
     raise UserError(f"unknown stress scene case '{case}'")
 
 
@@ -233,15 +335,26 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
     problems = []
     if not np.all(np.isfinite(image)):
         problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
-    mean_ref, mean_img = float(np.mean(ref)) / scale, float(np.mean(image)) / scale
+    mean_ref = float(np.mean(ref)) / scale
+    z = None
     if mean_ref > 0:
-        err = abs(mean_img / mean_ref - 1.0)
-        if not err < MEAN_TOLERANCE:
-            problems.append(f"image mean {mean_img:.4g} vs native {mean_ref:.4g} ({err:.1%})")
-    elif mean_img != 0:
-        problems.append(f"black scene rendered with mean {mean_img:.3g}")
-    lost = f"{row['n_nonfinite_samples']} non-finite samples"
+        z, mean_img = z_score(image / scale, ref / scale)
+        if not abs(z) <= Z_MAX:
+            problems.append(f"biased: image mean {mean_img:.4g} vs native {mean_ref:.4g}, z = {z:.2f}")
+    elif float(np.mean(image)) != 0:
+        problems.append(f"black scene rendered with mean {float(np.mean(image)):.3g}")
+    lost = f"{row['n_nonfinite_samples']} non-finite samples" + (f", z = {z:+.2f}" if z is not None else "")
     return Outcome(not problems, "; ".join([lost] + problems))
+
+
+def z_score(image: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    """(z, image mean): the difference of the image's and the reference's means in standard errors,
+    the error from the per-pixel differences (both images' noise included)."""
+    diff = (np.asarray(image, np.float64) - np.asarray(ref, np.float64)).mean(axis=-1).ravel()
+    err = diff.std(ddof=1) / np.sqrt(diff.size)
+    mean = float(diff.mean())
+    z = mean / err if err > 0 else (0.0 if mean == 0 else float("inf"))
+    return float(z), float(np.mean(image))
 
 
 _EXP = None

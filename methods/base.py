@@ -200,7 +200,18 @@ class ImageGroup:
 
 @dataclass(frozen=True)
 class GuideConfig:
-    """Base of every method's configuration; YAML carries overrides of these fields only."""
+    """Base of every method's configuration; YAML carries overrides of these fields only.
+
+    ``MAX_LEARNING_RATES`` names a trained method's learning-rate fields and the largest value each
+    accepts (:meth:`check_learning_rates`); ``harness stress`` trains long at exactly these values
+    and requires a finite guide whose pdf still integrates to one, so the bound is a tested claim."""
+    MAX_LEARNING_RATES: ClassVar[dict] = {}
+
+    def check_learning_rates(self) -> None:
+        for key, top in self.MAX_LEARNING_RATES.items():
+            value = float(getattr(self, key))
+            if not 0.0 < value <= top:
+                raise ConfigError(f"{key} must be in (0, {top:g}], got {getattr(self, key)}")
 
 
 def make_config(config_cls, overrides: dict | None = None):

@@ -60,6 +60,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -109,6 +110,8 @@ class DFConfig(GuideConfig):
     training_subset: str = "random"     # random | prefix (released code: first records in buffer order)
     inference: str = "auto"             # jit (in the tracer's kernels) | torch (host batches) | auto: jit on LLVM
     seed: int = 0
+    # 10x the paper's rates (3e-2, 8e-3): larger ones are untested; stress trains long at these
+    MAX_LEARNING_RATES: ClassVar[dict] = {"lr": 0.3, "nrc_lr": 0.08}
 
     def __post_init__(self):
         if self.interpolation not in INTERPOLATIONS:
@@ -128,9 +131,7 @@ class DFConfig(GuideConfig):
         for key in ("n_theta", "n_phi"):
             if int(getattr(self, key)) < 2:
                 raise ConfigError(f"{key} must be >= 2, got {getattr(self, key)}")
-        for key in ("lr", "nrc_lr"):
-            if not float(getattr(self, key)) > 0:
-                raise ConfigError(f"{key} must be > 0, got {getattr(self, key)}")
+        self.check_learning_rates()
         for key in ("ema_decay", "nrc_ema_decay"):
             if not 0.0 <= float(getattr(self, key)) < 1.0:
                 raise ConfigError(f"{key} must be in [0, 1), got {getattr(self, key)}")

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 import torch.nn as nn
@@ -324,6 +325,9 @@ class NISConfig(GuideConfig):
     min_width: float = 1e-3              # PQ bin-width floor
     seed: int = 0
 
+    # 10x the paper's rate (1e-3): larger ones are untested; stress trains long at these
+    MAX_LEARNING_RATES: ClassVar[dict] = {"lr": 1e-2}
+
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, got '{self.preset}'")
@@ -338,9 +342,9 @@ class NISConfig(GuideConfig):
             raise ConfigError(f"bsdf_fraction must be in (0, 1), got {self.bsdf_fraction}")
         if not 0.0 < float(self.alpha_min) < 0.5:
             raise ConfigError(f"alpha_min must be in (0, 0.5), got {self.alpha_min}")
-        for key in ("lr", "grad_clip"):
-            if not float(getattr(self, key)) > 0:
-                raise ConfigError(f"{key} must be > 0, got {getattr(self, key)}")
+        self.check_learning_rates()
+        if not float(self.grad_clip) > 0:
+            raise ConfigError(f"grad_clip must be > 0, got {self.grad_clip}")
         for key in ("bins", "layers", "blob_bins", "width", "hidden_layers", "batch", "min_batch", "steps_per_frame",
                     "max_train_depth"):
             if int(getattr(self, key)) < 1:

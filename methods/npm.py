@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mitsuba as mi
 import torch
@@ -103,6 +104,9 @@ class NPMConfig(GuideConfig):
     inference: str = "auto"              # jit (in the tracer's kernels) | torch (host batches) | auto: jit on LLVM
     seed: int = 0
 
+    # 10x the paper's rate (1e-2): larger ones are untested; stress trains long at these
+    MAX_LEARNING_RATES: ClassVar[dict] = {"lr": 0.1}
+
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, got '{self.preset}'")
@@ -116,9 +120,9 @@ class NPMConfig(GuideConfig):
             raise ConfigError(f"training_subset must be one of {', '.join(SUBSETS)}, got '{self.training_subset}'")
         if self.inference not in INFERENCE:
             raise ConfigError(f"inference must be one of {', '.join(INFERENCE)}, got '{self.inference}'")
-        for key in ("lr", "grad_clamp"):
-            if not float(getattr(self, key)) > 0:
-                raise ConfigError(f"{key} must be > 0, got {getattr(self, key)}")
+        self.check_learning_rates()
+        if not float(self.grad_clamp) > 0:
+            raise ConfigError(f"grad_clamp must be > 0, got {self.grad_clamp}")
         if not 0.0 <= float(self.l2):
             raise ConfigError(f"l2 must be >= 0, got {self.l2}")
         if not 0.0 <= float(self.ema_decay) < 1.0:

@@ -69,7 +69,7 @@ def test_variants_and_bad_options_fail_naming_the_key():
     assert methods.create("df-l").config.interpolation == "linear" and methods.create("df-l").nrc is not None
     assert methods.create("df-l-nc").nrc is None
     for key, value in (("n_theta", 1), ("n_phi", 0), ("interpolation", "cubic"), ("position_encoding", "hash"),
-                       ("lr", 0.0), ("nrc_lr", -1.0), ("bsdf_fraction", 1.0), ("training_subset", "first"),
+                       ("lr", 0.0), ("lr", 0.31), ("nrc_lr", -1.0), ("nrc_lr", 0.09), ("bsdf_fraction", 1.0), ("training_subset", "first"),
                        ("inference", "cuda"), ("inputs", "grid"), ("blob_bins", 0)):
         with pytest.raises(ConfigError, match=key):
             df.DistributionFactorization(**{key: value})

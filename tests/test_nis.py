@@ -376,7 +376,7 @@ def test_record_pdf_is_the_mixture_of_the_networks_that_sampled_it():
 # ---- options --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("key,value", [("coupling", "rqs"), ("conditioner", "transformer"), ("loss", "l2"),
                                        ("target", "albedo"), ("selection", "auto"), ("preset", "fast"),
-                                       ("bsdf_fraction", 1.0), ("lr", 0.0), ("layers", 1), ("alpha_min", 0.5)])
+                                       ("bsdf_fraction", 1.0), ("lr", 0.0), ("lr", 0.011), ("layers", 1), ("alpha_min", 0.5)])
 def test_bad_options_fail_at_construction_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         methods.create("nis", {key: value})

@@ -34,7 +34,7 @@ def _unit(n, gen, dtype=torch.float32):
 
 # ---- options ------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("key,value", [("lobes", 0), ("activation", "relu"), ("preset", "fast"), ("lr", 0.0),
-                                       ("lr", -1e-3), ("bsdf_fraction", 0.0), ("bsdf_fraction", 1.0),
+                                       ("lr", -1e-3), ("lr", 0.11), ("bsdf_fraction", 0.0), ("bsdf_fraction", 1.0),
                                        ("ema_decay", 1.0), ("grad_clamp", 0.0)])
 def test_bad_options_fail_at_construction_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
