@@ -193,8 +193,8 @@ def bench_neural(args) -> int:
     DF's θ/φ networks and radiance cache, NPM's mixture network). Table 3: the run-time breakdown of
     ``train_passes`` training passes (raytrace = pass time minus guide inference; method inference;
     method training; cache inference; cache training). Table 4: bytes of the tracer's wavefront state
-    (its memory estimate), the method and the cache, in the training phase and in the guiding-only
-    phase. Finally the guiding-only pass time of the method, of every ``--compare`` method (trained the
+    (its memory estimate, one chunk of ``max_paths``), the method and the cache, and the process's peak
+    RSS, in the training phase and in the guiding-only phase (one render pass). Finally the guiding-only pass time of the method, of every ``--compare`` method (trained the
     same way) and of PT, interleaved round by round; ratios are each round's time over PT's."""
     import torch
 
@@ -207,9 +207,12 @@ def bench_neural(args) -> int:
     guide = methods.create(args.method)
     if not isinstance(guide, TorchGuide):
         raise UserError(f"bench neural: '{args.method}' is not a neural (PyTorch) guide")
+    from harness.runner import _peak_rss_mb, _reset_peak_rss
     table2 = guide.time_ops([2 ** k for k in range(14, 19)], args.repeats)
-    scene, desc = scenes.load(args.scene)
-    tracer = Tracer(scene, TracerConfig(), guide)
+    scene, desc = scenes.load(args.scene, scale=getattr(args, "scale", 1.0))
+    tcfg = TracerConfig(**({"max_paths": args.max_paths} if getattr(args, "max_paths", None) else {}))
+    tracer = Tracer(scene, tcfg, guide)
+    _reset_peak_rss()
     w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
     tracer.render_pass(args.spp, 0, collect=True)             # compile the training kernels (not timed)
     parts = {"raytrace": 0.0, "method_inference": 0.0, "method_training": 0.0, "cache_inference": 0.0,
@@ -227,24 +230,28 @@ def bench_neural(args) -> int:
         parts["cache_inference"] += learned.cache_query_seconds
         parts["method_training"] += dt - learned.cache_seconds
     memory_training = guide.memory()
+    peak_training = _peak_rss_mb()
     frozen = guide.end_training()
     memory_guiding = guide.memory()
-    lanes = w * h * args.spp
+    _reset_peak_rss()
+    tracer.render_pass(args.spp, 1)
+    peak_guiding = _peak_rss_mb()
+    lanes = min(w * h * args.spp, tcfg.max_paths // args.spp * args.spp)  # traced at once (one chunk)
     memory = {"training": {"tracer": lanes * BYTES_PER_PATH["wavefront"] + record_bytes,
                            "method": memory_training["method_inference"] + memory_training["method_training"],
-                           "cache": memory_training["cache"]},
-              "guiding": {"tracer": lanes * BYTES_PER_PATH["wavefront"],
+                           "cache": memory_training["cache"], "peak_rss": (peak_training or 0) * 2 ** 20},
+              "guiding": {"tracer": lanes * BYTES_PER_PATH["wavefront"], "peak_rss": (peak_guiding or 0) * 2 ** 20,
                           "method": memory_guiding["method_inference"] + memory_guiding["method_training"],
                           "cache": memory_guiding["cache"]}}
     sides = {args.method: tracer}
     for other in args.compare:
-        t_other = Tracer(scene, TracerConfig(), create_variant(other))
+        t_other = Tracer(scene, tcfg, create_variant(other))
         if t_other.guide.needs_training:
             for i in range(args.train_passes):
                 learn_from_pass(t_other.guide, t_other.render_pass(args.spp, 100 + i, collect=True))
             t_other.guide.end_training()
         sides[other] = t_other
-    sides["pt"] = Tracer(scene, TracerConfig())
+    sides["pt"] = Tracer(scene, tcfg)
     for tr in sides.values():
         tr.render_pass(args.spp, 1)                           # compile the render kernels (not timed)
     times = {name: [] for name in sides}
@@ -257,11 +264,13 @@ def bench_neural(args) -> int:
             ratios[name].append(times[name][-1] / times["pt"][-1])
     cost = {name: statistics.median(v) for name, v in ratios.items()}
     result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
+              "max_paths": tcfg.max_paths,
               "train_passes": args.train_passes, "inference_in_kernel": not (guide.host or guide.compact_queries), "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
               "device": prov.get("device"), "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
               "guiding_pass_seconds_median": {name: statistics.median(v) for name, v in times.items()},
               "guiding_cost_vs_pt_median": cost, "stats": frozen}
-    print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}")
+    print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}, "
+          f"paths per chunk {tcfg.max_paths}")
     cols = [k for k in table2[0] if k != "batch"]
     print("Table 2 (ms per call; us per query where named): | batch | " + " | ".join(cols) + " |")
     for row in table2:

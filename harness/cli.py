@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per pass")
     bd.add_argument("--rounds", type=_positive("--rounds"), default=5)
     bd.add_argument("--repeats", type=_positive("--repeats"), default=3, help="calls per Table 2 timing")
+    bd.add_argument("--scale", type=float, default=1.0, help="multiplies the scene's resolution (Table 4 at two sizes)")
+    bd.add_argument("--max-paths", type=_positive("--max-paths"), default=None,
+                    help="the tracer's paths per chunk (default: TracerConfig's)")
     bd.add_argument("--json", action="store_true")
     bt = bsub.add_parser("tracer", help="native path vs our PT, interleaved in one process")
     bt.add_argument("--scene", default="cornell-box")

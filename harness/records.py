@@ -199,3 +199,31 @@ def _concat(chunks):
         dr.scatter(out, c, dr.arange(mi.UInt32, w) + offset)
         offset += w
     return out
+
+
+def merge_records(parts, first_lanes) -> Records:
+    """The records of a pass traced in chunks, as one :class:`Records`: every field concatenated in
+    chunk order, ``sample_index`` moved from the chunk's lanes to the pass's (``first_lanes``), the
+    drop counts summed."""
+    parts = [(p, f) for p, f in zip(parts, first_lanes) if p is not None]
+    for rec, first in parts:
+        if first and rec.size and rec.sample_index is not None:
+            rec.sample_index = rec.sample_index + first
+    counts = {}
+    for rec, _ in parts:
+        for key, value in rec.counts.items():
+            counts[key] = counts.get(key, 0) + value
+    filled = [rec for rec, _ in parts if rec.size > 0]
+    if len(filled) <= 1:  # nothing to concatenate
+        out = filled[0] if filled else parts[0][0]
+        out.counts = counts
+        return out
+    merged = Records(counts=counts)
+    for name in RECORD_FIELDS:
+        chunks = [rec.get(name) for rec in filled]
+        if chunks[0] is not None:
+            value = _concat(chunks)
+            dr.eval(value)
+            merged.set(name, value)
+    merged.size = sum(rec.size for rec in filled)
+    return merged

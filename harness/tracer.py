@@ -38,7 +38,7 @@ import numpy as np
 
 from harness import backend
 from harness.lane_rng import LaneRNG
-from harness.records import RecordBuilder, bsdf_roughness
+from harness.records import RecordBuilder, bsdf_roughness, merge_records
 from methods.base import ConfigError, GuideVertex, Query, Records, make_config
 
 mi = backend.init()
@@ -64,6 +64,7 @@ class TracerConfig:
     record_target: str = "weighted"     # what a record's Li holds of the next vertex's emission: weighted | full | indirect
     compaction: str = "on"              # wavefront render passes: on | off (gather live lanes when few are left; measured to pay)
     compact_below: float = 0.5          # with compaction on: compact when live lanes < this share of the wavefront
+    max_paths: int = 2 ** 20            # paths (lanes) traced at once: a larger pass runs in chunks of whole pixels
 
     def __post_init__(self):
         if self.max_scattering_events < -1:
@@ -78,6 +79,8 @@ class TracerConfig:
             raise ConfigError(f"compaction must be 'off' or 'on', got '{self.compaction}'")
         if not 0.0 < self.compact_below <= 1.0:
             raise ConfigError(f"compact_below must be in (0, 1], got {self.compact_below}")
+        if int(self.max_paths) < 1:
+            raise ConfigError(f"max_paths must be >= 1, got {self.max_paths}")
         if self.record_target not in ("weighted", "full", "indirect"):
             raise ConfigError(f"record_target must be weighted, full or indirect, got '{self.record_target}'")
 
@@ -226,58 +229,82 @@ class Tracer:
 
     def render_pass(self, spp: int, seed: int, collect: bool = False, moments: bool = False) -> PassResult:
         """One pass of ``spp`` samples per pixel with sampler seed ``seed``; records if ``collect``;
-        per-pixel sample moments if ``moments`` (for inverse-variance image combination)."""
+        per-pixel sample moments if ``moments`` (for inverse-variance image combination).
+
+        **Memory**: at most ``max_paths`` paths are traced at once. A pass with more (pixels x spp)
+        runs as chunks of whole pixels, each with its own sampler seed (the first chunk keeps
+        ``seed``), splatted into one film block; records and moments keep the pass's global lane
+        numbering (``sample_index // spp`` is the pixel), so a guide cannot tell a chunked pass from
+        a whole one, except by its noise. The path state, the per-bounce record buffers and a host
+        guide's query batches then scale with ``max_paths``, not with the resolution."""
         if spp <= 0:
             raise ConfigError(f"spp must be positive, got {spp}")
         mode = self.execution(collect)
         sensor = self.scene.sensors()[0]
         film = sensor.film()
         w, h = (int(v) for v in film.crop_size())
-        backend.check_memory(w * h * spp, BYTES_PER_PATH[mode + ("+records" if collect else "")], w, h, "render pass")
+        pixels = self._sampled_pixels(film)
+        per_chunk = max(1, int(self.config.max_paths) // spp)  # whole pixels per chunk
+        chunks = [(first, min(per_chunk, pixels - first)) for first in range(0, pixels, per_chunk)]
+        backend.check_memory(chunks[0][1] * spp, BYTES_PER_PATH[mode + ("+records" if collect else "")], w, h, "render pass")
         self.guide_seconds = 0.0
         override = self.guide.pass_nee()  # a guide may switch NEE per pass (PPG's kickstart)
         self.nee = (self.config.nee if override is None else bool(override)) and self.analysis.nee_possible
         t0 = time.perf_counter()
         with dr.suspend_grad():
-            sampler, spp = ADIntegrator.prepare(None, sensor=sensor, seed=seed, spp=spp, aovs=[])
-            ray, weight, pos = ADIntegrator.sample_rays(None, self.scene, sensor, sampler)
-            state = self._initial_state(mi.Ray3f(ray))
-            records = None
-            if mode == "megakernel":
-                state = self._megakernel(state, sampler)
-                stats = {}
-            else:
-                state, records, stats = self._wavefront(state, sampler, collect)
-                if records is not None:
-                    records.spp = spp
-            L = dr.select(state.valid_ray, state.L, 0.0)
-            block = film.create_block()
-            block.set_coalesce(block.coalesce() and spp >= 4)
-            ADIntegrator._splat_to_block(block, film, pos, value=L * weight, weight=1.0,
-                                         alpha=dr.select(state.valid_ray, mi.Float(1), mi.Float(0)),
-                                         aovs=[], wavelengths=ray.wavelengths)
-            n_bad = dr.sum(state.n_bad)
+            sums = dr.zeros(mi.Float, w * h * 6) if moments else None
+            n_bad, parts, stats, block = 0, [], {}, None
+            for k, (first, count) in enumerate(chunks):
+                sampler, spp = ADIntegrator.prepare(None, sensor=sensor, seed=chunk_seed(seed, k), spp=spp, aovs=[])
+                if len(chunks) > 1:
+                    sampler.seed(chunk_seed(seed, k), count * spp)
+                if block is None:  # after prepare(), which sets up the film's channels
+                    block = film.create_block()
+                    block.set_coalesce(block.coalesce() and spp >= 4)
+                ray, weight, pos = camera_rays(sensor, sampler, first, count)
+                state = self._initial_state(mi.Ray3f(ray))
+                if mode == "megakernel":
+                    state, records, chunk_stats = self._megakernel(state, sampler), None, {}
+                else:
+                    state, records, chunk_stats = self._wavefront(state, sampler, collect, first * spp)
+                L = dr.select(state.valid_ray, state.L, 0.0)
+                ADIntegrator._splat_to_block(block, film, pos, value=L * weight, weight=1.0,
+                                             alpha=dr.select(state.valid_ray, mi.Float(1), mi.Float(0)),
+                                             aovs=[], wavelengths=ray.wavelengths)
+                if moments:
+                    self._pixel_moments(sums, L * weight, spp, first * spp)
+                bad = dr.sum(state.n_bad)
+                dr.eval(block.tensor(), bad, sums)
+                n_bad += int(bad[0])
+                parts.append(records)
+                stats = merge_stats(stats, chunk_stats)
+            records = merge_records(parts, first_lanes=[first * spp for first, _ in chunks]) if collect else None
+            if records is not None:
+                records.spp = spp
             film.put_block(block)
             image = film.develop()
-            sums = self._pixel_moments(L * weight, spp, w, h) if moments else None
-            dr.eval(image, n_bad, sums)
+            dr.eval(image)
             dr.sync_thread()  # kernel launches are asynchronous: wait, or "seconds" measures only the launch
-        stats.update(execution=mode, nee=self.nee, seconds=time.perf_counter() - t0, n_nonfinite=int(n_bad[0]),
-                     samples=int(dr.width(state.L)), guide_seconds=self.guide_seconds)
+        stats.update(execution=mode, nee=self.nee, seconds=time.perf_counter() - t0, n_nonfinite=n_bad,
+                     samples=pixels * spp, guide_seconds=self.guide_seconds, chunks=len(chunks))
         return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats,
                           moments=None if sums is None else np.array(sums).reshape(h, w, 2, 3).transpose(2, 0, 1, 3))
 
     @staticmethod
-    def _pixel_moments(x, spp, w, h):
-        """Σx and Σx² per pixel and channel of the lanes' sample values; lanes are pixel-major
-        (``ADIntegrator.sample_rays``), so a lane's pixel is lane // spp. Ignores the reconstruction
-        filter: the variance of a pixel's own samples, as PPG's inverse-variance weights assume."""
-        sums = dr.zeros(mi.Float, w * h * 6)
-        pixel = (dr.arange(mi.UInt32, dr.width(x)) // spp) * 6
+    def _sampled_pixels(film) -> int:
+        size = film.crop_size() + (2 * film.rfilter().border_size() if film.sample_border() else 0)
+        return int(size[0]) * int(size[1])
+
+    @staticmethod
+    def _pixel_moments(sums, x, spp, first_lane: int = 0):
+        """Add Σx and Σx² per pixel and channel of the lanes' sample values to ``sums``; lanes are
+        pixel-major (:func:`camera_rays`), so a lane's pixel is (first_lane + lane) // spp. Ignores the
+        reconstruction filter: the variance of a pixel's own samples, as PPG's inverse-variance
+        weights assume."""
+        pixel = ((dr.arange(mi.UInt32, dr.width(x)) + first_lane) // spp) * 6
         for c in range(3):
             dr.scatter_reduce(dr.ReduceOp.Add, sums, x[c], pixel + c)
             dr.scatter_reduce(dr.ReduceOp.Add, sums, x[c] * x[c], pixel + 3 + c)
-        return sums
 
     # ------------------------------------------------------------------------------------------
     # Loop drivers
@@ -300,9 +327,9 @@ class Tracer:
                                        mode="symbolic")
         return state
 
-    def _wavefront(self, state, sampler, collect):
+    def _wavefront(self, state, sampler, collect, first_lane: int = 0):
         if self.config.compaction == "on" and not collect:
-            return self._wavefront_compacted(state, sampler)
+            return self._wavefront_compacted(state, sampler, first_lane)
         # built per pass, so it sees the record fields the guide asks for now
         builder = RecordBuilder(self.config.record_target, self.guide.record_fields) if collect else None
         bounces, lanes = [], []
@@ -323,7 +350,7 @@ class Tracer:
         records = builder.finish(bounces) if collect else None
         return state, records, stats
 
-    def _wavefront_compacted(self, state, sampler):
+    def _wavefront_compacted(self, state, sampler, first_lane: int = 0):
         """Wavefront that gathers the live lanes into a narrower wavefront once few are left.
 
         ``mi.Sampler`` state cannot be gathered, so path sampling here draws from per-lane PCG32
@@ -336,7 +363,7 @@ class Tracer:
         salt = sampler.next_1d()  # one draw of the seeded sampler decorrelates passes
         dr.eval(salt)
         index = dr.arange(mi.UInt32, n)
-        rng = LaneRNG(index, salt)
+        rng = LaneRNG(index + first_lane, salt)  # streams keyed by the pass's lane, whatever the chunk
         L_out, valid_out, bad_out = dr.zeros(mi.Spectrum, n), dr.zeros(mi.Bool, n), dr.zeros(mi.UInt32, n)
         lanes, bounce, compactions = [], 0, 0
         while True:
@@ -596,6 +623,67 @@ class Tracer:
         # The guide's outputs may alias host buffers that it reuses: copy them into Dr.Jit now.
         dr.eval(out)
         return out
+
+
+def chunk_seed(seed: int, k: int) -> int:
+    """The sampler seed of chunk ``k`` of a pass (chunk 0 keeps the pass's seed): a 32-bit mix, so no
+    chunk of one pass replays a chunk or a pass of another seed by construction of small offsets."""
+    if k == 0:
+        return int(seed)
+    x = (int(seed) * 0x9E3779B1 + k * 0x85EBCA77 + 0x165667B1) & 0xFFFFFFFF
+    x ^= x >> 15
+    x = (x * 0x2C1B3C6D) & 0xFFFFFFFF
+    return x ^ (x >> 12)
+
+
+def camera_rays(sensor, sampler, first_pixel: int, n_pixels: int):
+    """Primary rays of pixels ``first_pixel .. first_pixel + n_pixels - 1`` (row-major over the film's
+    crop, plus its border where the film samples one), ``sampler.sample_count()`` lanes per pixel,
+    pixel-major: (ray, weight, splatting position). Mitsuba's ``ADIntegrator.sample_rays`` for a
+    range of pixels (our own code, so a pass can be traced in chunks)."""
+    film = sensor.film()
+    size = film.crop_size()
+    border = film.rfilter().border_size()
+    if film.sample_border():
+        size += 2 * border
+    spp = sampler.sample_count()
+    idx = dr.arange(mi.UInt32, n_pixels * spp)
+    log_spp = dr.log2i(spp)
+    idx = (idx >> dr.opaque(mi.UInt32, log_spp)) if (1 << log_spp) == spp else idx // dr.opaque(mi.UInt32, spp)
+    idx += dr.opaque(mi.UInt32, first_pixel)
+    pos = mi.Vector2i()
+    pos.y = idx // size[0]
+    pos.x = dr.fma(mi.UInt32(mi.Int32(-size[0])), pos.y, idx)
+    if film.sample_border():
+        pos -= border
+    pos += mi.Vector2i(film.crop_offset())
+    pos_f = mi.Vector2f(pos) + sampler.next_2d()
+    scale = dr.rcp(mi.ScalarVector2f(film.crop_size()))
+    offset = -mi.ScalarVector2f(film.crop_offset()) * scale
+    aperture = sampler.next_2d() if sensor.needs_aperture_sample() else mi.Vector2f(0.0)
+    time_ = sensor.shutter_open()
+    if sensor.shutter_open_time() > 0:
+        time_ += sampler.next_1d() * sensor.shutter_open_time()
+    wavelength = sampler.next_1d() if mi.is_spectral else 0
+    ray, weight = sensor.sample_ray_differential(time=time_, sample1=wavelength, sample2=dr.fma(pos_f, scale, offset),
+                                                 sample3=aperture)
+    return ray, weight, (mi.Vector2f(pos) if film.rfilter().is_box_filter() else pos_f)
+
+
+def merge_stats(a: dict, b: dict) -> dict:
+    """Per-pass statistics of two chunks: the most bounces, live lanes summed per bounce."""
+    if not a:
+        return dict(b)
+    out = dict(a)
+    for key, value in b.items():
+        if key == "live_lanes":
+            x, y = a.get(key, []), value
+            out[key] = [(x[i] if i < len(x) else 0) + (y[i] if i < len(y) else 0) for i in range(max(len(x), len(y)))]
+        elif key == "bounces":
+            out[key] = max(a.get(key, 0), value)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[key] = a.get(key, 0) + value
+    return out
 
 
 def native_render(scene, max_depth: int, spp: int, seed: int = 0, rr_depth: int = 5) -> np.ndarray:

@@ -1,0 +1,65 @@
+"""Passes traced in chunks of at most ``max_paths`` paths (the tracer's memory bound): the first chunk
+is the unchunked pass's own pixels, records and moments keep the pass's lane numbering, and the
+estimate stays unbiased, with a host guide too."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from harness import stress
+from harness.backend import init
+from harness.tracer import Tracer, TracerConfig, chunk_seed
+from methods.base import ConfigError
+
+mi = init()
+
+
+@pytest.fixture(scope="module")
+def room():
+    """24x16, box filter (a pixel's value is its own samples only), an area light."""
+    return mi.load_dict(stress.scene_dict(mi, "light-1e-6")[0])
+
+
+def test_first_chunk_is_the_whole_pass_and_lanes_stay_global(room):
+    whole = Tracer(room, TracerConfig()).render_pass(4, 7, collect=True, moments=True)
+    parts = Tracer(room, TracerConfig(max_paths=4 * 50)).render_pass(4, 7, collect=True, moments=True)
+    assert whole.stats["chunks"] == 1 and parts.stats["chunks"] == 8  # 384 pixels, 50 per chunk
+    a, b = whole.image.reshape(-1, 3), parts.image.reshape(-1, 3)
+    assert np.array_equal(a[:50], b[:50]) and not np.array_equal(a[50:], b[50:])
+    ra, rb = whole.records, parts.records
+    ia, ib = np.array(ra.sample_index), np.array(rb.sample_index)
+    first = ia < 200
+    assert np.array_equal(ia[first], ib[ib < 200]) and np.allclose(np.array(ra.Li)[:, first], np.array(rb.Li)[:, ib < 200])
+    assert ib.max() > 1500 and ib.max() < 384 * 4 and rb.spp == 4
+    assert rb.counts["candidates"] >= rb.size and rb.counts["kept"] == rb.size
+    # moments by the pass's pixel: with a box filter, Σx / spp is the pixel value
+    assert np.allclose(parts.moments[0] / 4, parts.image, rtol=1e-4, atol=1e-9 * parts.image.max())
+    assert parts.stats["samples"] == 384 * 4
+
+
+def test_chunked_passes_are_unbiased(room):
+    from harness.reference import render_native
+    ref = render_native(room, 7, 1024, progress=False)
+    tracer = Tracer(room, TracerConfig(max_paths=64))  # 16 pixels of 4 spp per chunk: 24 chunks
+    image = np.mean([tracer.render_pass(4, 100 + i).image for i in range(8)], axis=0)
+    z, _ = stress.z_score(image, ref)
+    assert abs(z) < 3.5, z
+
+
+def test_a_host_guide_runs_chunked_and_learns_from_merged_records(room):
+    import methods
+    guide = methods.create("npm")
+    tracer = Tracer(room, TracerConfig(max_paths=4 * 96), guide)
+    res = tracer.render_pass(4, 3, collect=True)
+    assert res.stats["chunks"] == 4 and res.records.size > 0
+    guide.update(res.records)
+    guide.end_training()
+    out = tracer.render_pass(4, 5)
+    assert out.stats["chunks"] == 4 and np.all(np.isfinite(out.image)) and out.image.mean() > 0
+
+
+def test_chunk_seeds_differ_and_the_first_is_the_pass_seed():
+    seeds = {chunk_seed(s, k) for s in range(50) for k in range(1, 50)}
+    assert len(seeds) == 49 * 50 and chunk_seed(12, 0) == 12
+    with pytest.raises(ConfigError, match="max_paths must be >= 1"):
+        TracerConfig(max_paths=0)
