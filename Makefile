@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and exactly: the CPU wheel, never a CUDA build pulled in by a loose requirement
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e .
+	$(PY) -m pip install --quiet -e '.[ray]'
 	@touch $(STAMP)
 
 setup: $(STAMP)

@@ -103,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-report", action="store_true", help="skip writing the tables and plots")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a config key (YAML value; dots for nesting), e.g. --set preset=paper --set scale=4")
+    run.add_argument("--executor", choices=["local", "ray"], help="where cells run (default: the config's, else local)")
+    run.add_argument("--ray-address", help="Ray cluster address (default: $RAY_ADDRESS, else a local cluster)")
 
     cv = sub.add_parser("curve", help="relMSE against the budget: the config run once per budget, log-log plot and "
                         "the budget from which each method beats PT")
@@ -221,16 +223,31 @@ def _scene(args) -> int:
 
 
 def _run(args) -> int:
+    import os
+
     from harness import config, runner
     if args.out and len(args.config) > 1:
         raise UserError("--out needs exactly one config")
     overrides = _overrides(args.set)
+    if args.executor or args.ray_address:
+        executor = dict(overrides.get("executor") or {}) if isinstance(overrides.get("executor"), dict) else {}
+        executor.update({"type": args.executor or "ray"}, **({"address": args.ray_address} if args.ray_address else {}))
+        overrides["executor"] = executor
     experiments = [config.load(path, overrides) for path in args.config]  # all validated before any work
+    if any(e.executor["type"] == "ray" for e in experiments):
+        from harness.cluster import import_ray
+        import_ray()  # one error line before any work where Ray is missing
+    status = 0
     for exp in experiments:
-        folder = runner.run_experiment(exp, args.out, quiet=args.quiet)
+        try:
+            folder = runner.run_experiment(exp, args.out, quiet=args.quiet)
+        except runner.CellsFailed as exc:  # the others finished: tables from them, then status 1
+            folder = os.path.abspath(args.out or os.path.join(config.ROOT, "results", exp.name))
+            print(f"error: {exc}", file=sys.stderr)
+            status = 1
         if not args.no_report:
             _report(folder)
-    return 0
+    return status
 
 
 def _report(folder) -> int:

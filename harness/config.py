@@ -24,6 +24,9 @@ key (with the closest valid one), and nothing in the results folder is touched. 
                    (optional ``{scene: path.exr}`` to use given references instead of rendering),
                    ``save_snapshots`` (also write the running image at each checkpoint as EXR)
 ``variant``        Mitsuba variant (default: automatic)
+``executor``       ``local`` (default: cells one after another in this process) or ``ray`` (one Ray task
+                   per cell, see :mod:`harness.cluster`); as a mapping ``{type: ray, address: ...,
+                   cpus_per_cell: N}``. It never changes a cell's key or result, only where it runs
 """
 from __future__ import annotations
 
@@ -44,7 +47,7 @@ PRESETS = {
     "practical": {"runs": 3, "tracer": {"max_scattering_events": 6, "nee": True, "russian_roulette": True}},
 }
 TOP_KEYS = {"name", "preset", "scenes", "methods", "budget", "training_fraction", "runs", "n_runs", "base_seed", "width",
-            "height", "scale", "spp_per_pass", "tracer", "method_defaults", "metrics", "variant"}
+            "height", "scale", "spp_per_pass", "tracer", "method_defaults", "metrics", "variant", "executor"}
 METRIC_KEYS = {"reference_spp", "checkpoints_spp", "checkpoints_seconds", "references", "save_snapshots"}
 DEFAULT_TRAINING = {"spp": 0.33, "seconds": 0.30}
 
@@ -79,6 +82,7 @@ class Experiment:
     save_snapshots: bool
     variant: str | None
     source: str = ""
+    executor: dict = dataclasses.field(default_factory=lambda: {"type": "local"})  # never part of a cell's key
 
     def resolved(self) -> dict:
         """The config as run, written next to the results."""
@@ -194,9 +198,29 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
                              if metrics.get("checkpoints_seconds") is not None
                              else default_checkpoints_seconds(amount) if kind == "seconds" else []),
         references=refs, save_snapshots=bool(metrics.get("save_snapshots", False)), variant=cfg.get("variant"),
-        source=os.path.abspath(path))
+        source=os.path.abspath(path), executor=_executor(cfg.get("executor"), where))
     _validate_components(exp, where)
     return exp
+
+
+EXECUTORS = ("local", "ray")
+EXECUTOR_KEYS = {"type", "address", "cpus_per_cell"}
+
+
+def _executor(value, where: str) -> dict:
+    """``executor``: a name or ``{type, address, cpus_per_cell}``, validated."""
+    value = {"type": "local"} if value is None else ({"type": value} if isinstance(value, str) else value)
+    if not isinstance(value, dict):
+        raise UserError(f"'executor' in {where} must be local, ray or a mapping with 'type', got {value!r}")
+    _unknown(value, EXECUTOR_KEYS, f"{where} executor")
+    out = {"type": value.get("type", "local"), **{k: v for k, v in value.items() if k != "type"}}
+    if out["type"] not in EXECUTORS:
+        raise UserError(f"unknown executor '{out['type']}' in {where}; valid: {', '.join(EXECUTORS)}")
+    if "cpus_per_cell" in out:
+        _positive_int(out["cpus_per_cell"], "executor.cpus_per_cell", where)
+    if "address" in out and not isinstance(out["address"], str):
+        raise UserError(f"'executor.address' in {where} must be a string such as ray://host:10001 or auto")
+    return out
 
 
 def _checkpoints(metrics: dict, key: str, budget, where: str) -> list:

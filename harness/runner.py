@@ -605,8 +605,6 @@ def _run_experiment(exp, out: str, quiet: bool) -> str:
 def _sweep(exp, out: str, quiet: bool, loaded) -> str:
     from tqdm import tqdm
 
-    from harness import reference
-    from harness.images import read_exr, write_exr
     from harness.tracer import TracerConfig
     partial = remove_partial_files(out)
     if partial:
@@ -625,16 +623,18 @@ def _sweep(exp, out: str, quiet: bool, loaded) -> str:
     todo = [c for c in cells if not _cell_done(out, c[-1])]
     if not quiet:
         print(f"{exp.name}: {len(cells)} cells, {len(cells) - len(todo)} done, {len(todo)} to run -> {out}", flush=True)
+    if exp.executor.get("type") == "ray":
+        from harness import cluster
+        failed = cluster.run_cells(exp, out, todo, max_depth, quiet)
+        collect_tables(out, [c[-1] for c in cells])
+        if failed:
+            raise CellsFailed(failed)
+        return out
     refs = {}
     bar = tqdm(total=len(todo), desc=exp.name, unit="cell", disable=quiet, leave=False, file=sys.stderr)
     for spec, scene, desc, given, m, run, seed, key in todo:
         if desc["name"] not in refs:
-            if given:
-                refs[desc["name"]] = (read_exr(given)[0], {"spp": None, "path": given})
-            else:
-                image, meta, _ = reference.get_reference(spec, max_depth=max_depth, spp=exp.reference_spp,
-                                                         scene=scene, desc=desc, progress=not quiet)
-                refs[desc["name"]] = (image, meta)
+            refs[desc["name"]] = reference_for(exp, spec, scene, desc, given, max_depth, quiet)
         ref, ref_meta = refs[desc["name"]]
         bar.set_postfix_str(f"{desc['name']} {m.label} seed {seed}")
         inner = tqdm(total=exp.budget, desc="  " + ("spp" if exp.budget_kind == "spp" else "seconds"),
@@ -646,29 +646,64 @@ def _sweep(exp, out: str, quiet: bool, loaded) -> str:
             inner.refresh()
         row, conv, image = run_cell(exp, scene, ref, m, seed, progress=progress)
         inner.close()
-        row.update(experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
-                   seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
-                   ref_spp=ref_meta.get("spp"), ref_floor=ref_meta.get("floor_relmse", float("nan")),
-                   cell=key, commit=prov["git"]["commit"], dirty=prov["git"]["dirty"],
-                   variant=prov["variant"], device=prov["device"], mitsuba=prov["mitsuba"], drjit=prov["drjit"],
-                   python=prov["python"], date=time.strftime("%Y-%m-%dT%H:%M:%S"))
-        write_exr(os.path.join(out, "images", f"{desc['name']}_{m.label}_seed{seed}.exr"), image,
-                  {"cell": key, "scene": desc["name"], "method": m.label, "seed": seed, "spp": row["spp"]})
-        for c in conv:
-            snapshot = c.pop("image", None)
-            if snapshot is not None:
-                write_exr(os.path.join(out, "images", "snapshots", f"{desc['name']}_{m.label}_seed{seed}_spp{c['spp']}.exr"),
-                          snapshot, {"cell": key, "spp": c["spp"], "seconds": c["seconds"]})
-        # the cell file is written last: it is the commit point of the cell
-        write_atomic(os.path.join(out, "cells", f"{key}.json"), json.dumps({"row": row, "convergence": conv}))
+        store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, prov)
         bar.update(1)
         if not quiet:
-            flag = "" if row["status"] == "ok" else f" [{row['status']}]"
-            tqdm.write(f"  {desc['name']:<14s} {m.label:<10s} seed {seed}: relMSE {row['relmse']:.4g}{flag}, "
-                       f"{row['spp']} spp, {row['seconds']:.1f} s", file=sys.stderr)
+            tqdm.write(cell_line(desc["name"], m.label, seed, row), file=sys.stderr)
     bar.close()
     collect_tables(out, [c[-1] for c in cells])
     return out
+
+
+class CellsFailed(RuntimeError):
+    """Cells that raised (on Ray: after their retry); the others finished and are in the tables."""
+
+    def __init__(self, failed: list[tuple[str, str]]):
+        self.failed = failed
+        super().__init__(f"{len(failed)} cell(s) failed: " + "; ".join(f"{name}: {err}" for name, err in failed[:3]))
+
+
+def reference_for(exp, spec, scene, desc, given, max_depth: int, quiet: bool = True):
+    """(image, metadata) of a scene's reference: the given EXR, or the cached/rendered native one."""
+    from harness import reference
+    from harness.images import read_exr
+    if given:
+        return read_exr(given)[0], {"spp": None, "path": given}
+    image, meta, _ = reference.get_reference(spec, max_depth=max_depth, spp=exp.reference_spp, scene=scene,
+                                             desc=desc, progress=not quiet)
+    return image, meta
+
+
+def node_name() -> str:
+    import socket
+    return socket.gethostname()
+
+
+def store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, prov, node: str | None = None) -> None:
+    """Complete a cell's row with its provenance and write its image, snapshots and (last: the commit
+    point of the cell) its JSON file, each atomically."""
+    from harness.images import write_exr
+    row.update(experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
+               seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
+               ref_spp=ref_meta.get("spp"), ref_floor=ref_meta.get("floor_relmse", float("nan")),
+               cell=key, commit=prov["git"]["commit"], dirty=prov["git"]["dirty"],
+               variant=prov["variant"], device=prov["device"], mitsuba=prov["mitsuba"], drjit=prov["drjit"],
+               python=prov["python"], node=node or node_name(), executor=exp.executor.get("type", "local"),
+               date=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    write_exr(os.path.join(out, "images", f"{desc['name']}_{m.label}_seed{seed}.exr"), image,
+              {"cell": key, "scene": desc["name"], "method": m.label, "seed": seed, "spp": row["spp"]})
+    for c in conv:
+        snapshot = c.pop("image", None)
+        if snapshot is not None:
+            write_exr(os.path.join(out, "images", "snapshots", f"{desc['name']}_{m.label}_seed{seed}_spp{c['spp']}.exr"),
+                      snapshot, {"cell": key, "spp": c["spp"], "seconds": c["seconds"]})
+    write_atomic(os.path.join(out, "cells", f"{key}.json"), json.dumps({"row": row, "convergence": conv}))
+
+
+def cell_line(scene: str, label: str, seed: int, row: dict) -> str:
+    flag = "" if row["status"] == "ok" else f" [{row['status']}]"
+    return (f"  {scene:<14s} {label:<10s} seed {seed}: relMSE {row['relmse']:.4g}{flag}, "
+            f"{row['spp']} spp, {row['seconds']:.1f} s")
 
 
 def _cell_done(out: str, key: str) -> bool:

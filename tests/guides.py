@@ -234,3 +234,10 @@ class FragileGuide(LearnedLobeGuide):
                 self.axis_state = d / np.linalg.norm(d)
             self.axis = tuple(float(x) for x in self.axis_state)
         return UpdateResult()
+
+
+class RaisingGuide(NoopTrainingGuide):
+    """Raises in every update: a cell that fails wherever it runs (the Ray executor's failure test)."""
+
+    def update(self, records):
+        raise RuntimeError("this guide always fails")

@@ -78,11 +78,14 @@ door, seeds 0-2; relMSE mean ± std):
   equal spp) does: PPG/PT and vapg/PT are 2.1 and 4.5 at 96x54, 0.94 and 2.1 at 192x108, 0.51
   and 1.11 at 384x216 (2 seeds), roughly halving per 4x pixels. The DF paper's 1280x720 has 44x
   our pixels, which puts its vapg 3.8x and PPG 9.7x better than PT within reach of this trend.
-* Against the budget (``python -m harness curve configs/vapg-spp.yaml --spp 64 128 256 512 1024``, one
-  run per budget, 3 seeds): vapg/PT grows with spp, 1.59x at 64, 1.80, 2.07, 2.46, 2.51x at 1024 (paired
-  interval above 1 at 64, 512 and 1024): PT falls as 1/N (3.31 to 0.263 over 16x the samples), vapg only
-  7.9x (5.26 to 0.669), so at 192x108 vapg does not overtake PT by 1024 spp and moves away from it; PPG
-  stays within noise of PT (0.86-1.03x).
+* Against the budget (``python -m harness curve configs/vapg-spp.yaml --spp 64 128 ... 4096``, one
+  run per budget, 3 seeds): vapg/PT is 1.59x at 64 spp, 1.80, 2.07, 2.46, 2.51x at 1024, then falls,
+  1.55x at 2048 and 1.07x at 4096 (paired interval 0.40-2.81: no longer distinguishable from PT).
+  Up to 1024 spp PT gains as 1/N and vapg slower; beyond it the trees, trained on more paths per
+  D-tree, finally pay: vapg 0.669 -> 0.075 over 4x the samples (8.9x), PT 0.263 -> 0.067 (3.9x).
+  So at 192x108 vapg does not overtake PT by 4096 spp, and the trend puts the crossing near 8192.
+  PPG overtakes PT from 2048 spp (0.56x, interval 0.38-0.84; 0.41x at 4096, 0.26-0.64) and is within
+  noise of it below (0.86-1.03x).
 * Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
   and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
   effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
