@@ -244,6 +244,12 @@ class Tracer:
         film = sensor.film()
         w, h = (int(v) for v in film.crop_size())
         pixels = self._sampled_pixels(film)
+        probe = sensor.sampler().clone()
+        probe.set_sample_count(spp)
+        spp = probe.sample_count()  # a sampler may round the count (e.g. to a square)
+        if pixels * spp >= 2 ** 32:  # lanes are numbered in 32 bits across the pass (records, moments)
+            raise backend.UserError(f"render pass: {w}x{h} pixels x {spp} spp = {pixels * spp} samples, more than "
+                                    f"2^32 in one pass; lower the spp per pass")
         per_chunk = max(1, int(self.config.max_paths) // spp)  # whole pixels per chunk
         chunks = [(first, min(per_chunk, pixels - first)) for first in range(0, pixels, per_chunk)]
         backend.check_memory(chunks[0][1] * spp, BYTES_PER_PATH[mode + ("+records" if collect else "")], w, h, "render pass")
@@ -255,9 +261,7 @@ class Tracer:
             sums = dr.zeros(mi.Float, w * h * 6) if moments else None
             n_bad, parts, stats, block = 0, [], {}, None
             for k, (first, count) in enumerate(chunks):
-                sampler, spp = ADIntegrator.prepare(None, sensor=sensor, seed=chunk_seed(seed, k), spp=spp, aovs=[])
-                if len(chunks) > 1:
-                    sampler.seed(chunk_seed(seed, k), count * spp)
+                sampler = prepare_sampler(sensor, chunk_seed(seed, k), spp, count * spp)
                 if block is None:  # after prepare(), which sets up the film's channels
                     block = film.create_block()
                     block.set_coalesce(block.coalesce() and spp >= 4)
@@ -623,6 +627,18 @@ class Tracer:
         # The guide's outputs may alias host buffers that it reuses: copy them into Dr.Jit now.
         dr.eval(out)
         return out
+
+
+def prepare_sampler(sensor, seed: int, spp: int, lanes: int):
+    """A clone of the sensor's sampler with ``spp`` samples per pixel, seeded for ``lanes`` lanes, and the
+    film prepared: ``ADIntegrator.prepare`` for one chunk of a pass (it checks the whole film's sample
+    count against 2^32, which a chunked pass may exceed in total; the pass checks its own lane count)."""
+    sampler = sensor.sampler().clone()
+    sampler.set_sample_count(spp)
+    sampler.set_samples_per_wavefront(sampler.sample_count())
+    sampler.seed(seed, lanes)
+    sensor.film().prepare([])
+    return sampler
 
 
 def chunk_seed(seed: int, k: int) -> int:

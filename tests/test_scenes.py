@@ -111,6 +111,11 @@ def test_optional_product_inputs_are_skipped_on_diffuse_only_scenes():
 
 
 def test_pass_too_large_for_memory_is_refused_before_work():
+    """Large images are traced in chunks of max_paths paths, so only two things are refused: more than
+    2^32 samples in one pass (32-bit lane numbers), and a single pixel's samples that do not fit."""
     s, _ = scenes.load("furnace", 4000, 4000)
-    with pytest.raises(UserError, match="needs about .* GiB"):
+    with pytest.raises(UserError, match="more than 2\\^32 in one pass"):
         Tracer(s).render_pass(4096, 0)
+    s, _ = scenes.load("furnace", 4, 4)
+    with pytest.raises(UserError, match="needs about .* GiB"):
+        Tracer(s).render_pass(2 ** 27, 0)  # one pixel per chunk is still 2^27 paths

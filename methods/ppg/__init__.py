@@ -86,6 +86,10 @@ door, seeds 0-2; relMSE mean ± std):
   So at 192x108 vapg does not overtake PT by 4096 spp, and the trend puts the crossing near 8192.
   PPG overtakes PT from 2048 spp (0.56x, interval 0.38-0.84; 0.41x at 4096, 0.26-0.64) and is within
   noise of it below (0.86-1.03x).
+* Resolution and budget together (``configs/vapg-spp.yaml`` with ``scale=2``, 384x216, 1024 spp, 3 seeds,
+  reference 16384 spp, floor 0.0008): PT 0.266 ± 0.004, PPG 0.0547 ± 0.001, vapg 0.150 ± 0.015; paired
+  ratios to PT 0.21x [0.19, 0.23] and 0.56x [0.43, 0.73]. With 4x the pixels both beat PT clearly and
+  in the DF paper's order (PPG < vapg < PT), so vapg losing at 192x108 is a small-budget property.
 * Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
   and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
   effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
