@@ -116,6 +116,6 @@ def test_pass_too_large_for_memory_is_refused_before_work():
     s, _ = scenes.load("furnace", 4000, 4000)
     with pytest.raises(UserError, match="more than 2\\^32 in one pass"):
         Tracer(s).render_pass(4096, 0)
-    s, _ = scenes.load("furnace", 4, 4)
+    s, _ = scenes.load("furnace", 1, 1)
     with pytest.raises(UserError, match="needs about .* GiB"):
-        Tracer(s).render_pass(2 ** 27, 0)  # one pixel per chunk is still 2^27 paths
+        Tracer(s).render_pass(2 ** 31, 0)  # one pixel per chunk is still 2^31 paths (256 GiB of path state)
