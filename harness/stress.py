@@ -409,6 +409,8 @@ def run_stress(method_names=None, quick: bool = False, out: str | None = None, l
             rows.append({"method": label, "case": case, "passed": res.passed, "detail": res.detail,
                          "seconds": time.perf_counter() - t0})
             print(f"  {label:<12s} {case:<18s} {_verdict(res.passed):<5s} {res.detail}", flush=True)
+        # the table so far after every method: a long run stopped part-way keeps what it found
+        write_table(out, rows, cases, [e[0] for e in entries if any(r["method"] == e[0] for r in rows)])
     robust_rows, bad_input_rows = (_robustness() if robustness else ([], []))
     write_table(out, rows, cases, [e[0] for e in entries], robust_rows, bad_input_rows)
     return out
