@@ -135,76 +135,58 @@ def _with(edit: str, base: str = GOOD) -> str:
     return "\n".join(lines + [edit]) + "\n"
 
 
+# (what is wrong, the config's text): each goes through `python -m harness run`
+BAD_CONFIGS = [
+    ("YAML syntax error", GOOD.replace("budget: {spp: 32}", "budget: {spp: 32")),
+    ("config is not a mapping", "- pt\n- ppg\n"),
+    ("unknown top-level key", GOOD + "runz: 3\n"),
+    ("unknown method", _with("methods: [pt, ppgg]")),
+    ("unknown scene", _with("scenes: [nowhere-room]")),
+    ("negative spp budget", _with("budget: {spp: -32}")),
+    ("two budgets at once", _with("budget: {spp: 32, seconds: 2}")),
+    ("zero seconds budget", _with("budget: {seconds: 0}")),
+    ("training fraction above 1", _with("training_fraction: 1.5")),
+    ("negative training fraction", _with("training_fraction: -0.2")),
+    ("zero runs", _with("runs: 0")),
+    ("budget not a multiple of the pass size", _with("spp_per_pass: 3")),
+    ("negative resolution scale", _with("scale: -2")),
+    ("resolution too large", _with("width: 100000").replace("height: 24", "height: 100000")),
+    ("unknown method option", _with("methods: [pt, {method: ppg, config: {spatial_treshold: 8}}]")),
+    ("method option out of range", _with("methods: [pt, {method: ppg, config: {bsdf_fraction: 1.5}}]")),
+    ("missing reference file", GOOD + "metrics: {references: {cornell-box: nope.exr}}\n"),
+    ("wrong-size reference", _with("metrics: {references: {cornell-box: small.exr}}")),
+    ("reference with a NaN", _with("metrics: {references: {cornell-box: nan.exr}}")),
+    ("reference that is not an EXR", _with("metrics: {references: {cornell-box: text.exr}}")),
+    ("checkpoint past the budget", _with("metrics: {reference_spp: 256, checkpoints_spp: [8, 999]}")),
+    ("zero reference spp", _with("metrics: {reference_spp: 0}")),
+]
+
+
 def bad_inputs(work: str) -> list[tuple[str, list[str]]]:
     """(name, argv) of every bad command; writes the files they need into ``work``."""
     ref = os.path.join("results", "exp")
     nan = np.ones((24, 24, 3), np.float32)
     nan[3, 4, 1] = np.nan
-    files = {
-        "syntax": _write(work, "syntax.yaml", GOOD.replace("budget: {spp: 32}", "budget: {spp: 32")),
-        "list": _write(work, "list.yaml", "- pt\n- ppg\n"),
-        "key": _write(work, "key.yaml", GOOD + "runz: 3\n"),
-        "method": _write(work, "method.yaml", _with("methods: [pt, ppgg]")),
-        "scene": _write(work, "scene.yaml", _with("scenes: [nowhere-room]")),
-        "neg": _write(work, "neg.yaml", _with("budget: {spp: -32}")),
-        "both": _write(work, "both.yaml", _with("budget: {spp: 32, seconds: 2}")),
-        "zero-s": _write(work, "zero-s.yaml", _with("budget: {seconds: 0}")),
-        "frac-hi": _write(work, "frac-hi.yaml", _with("training_fraction: 1.5")),
-        "frac-lo": _write(work, "frac-lo.yaml", _with("training_fraction: -0.2")),
-        "runs0": _write(work, "runs0.yaml", _with("runs: 0")),
-        "pass": _write(work, "pass.yaml", _with("spp_per_pass: 3")),
-        "scale": _write(work, "scale.yaml", _with("scale: -2")),
-        "huge": _write(work, "huge.yaml", _with("width: 100000").replace("height: 24", "height: 100000")),
-        "option": _write(work, "option.yaml", _with("methods: [pt, {method: ppg, config: {spatial_treshold: 8}}]")),
-        "range": _write(work, "range.yaml", _with("methods: [pt, {method: ppg, config: {bsdf_fraction: 1.5}}]")),
-        "ref-missing": _write(work, "ref-missing.yaml", GOOD + "metrics: {references: {cornell-box: nope.exr}}\n"),
-        "ref-size": _write(work, "ref-size.yaml", _with("metrics: {references: {cornell-box: small.exr}}")),
-        "ref-nan": _write(work, "ref-nan.yaml", _with("metrics: {references: {cornell-box: nan.exr}}")),
-        "ref-text": _write(work, "ref-text.yaml", _with("metrics: {references: {cornell-box: text.exr}}")),
-        "ckpt": _write(work, "ckpt.yaml", _with("metrics: {reference_spp: 256, checkpoints_spp: [8, 999]}")),
-        "refspp": _write(work, "refspp.yaml", _with("metrics: {reference_spp: 0}")),
-        "good": _write(work, "good.yaml", GOOD),
-    }
     _exr(work, "small.exr", np.ones((8, 8, 3), np.float32))
     _exr(work, "nan.exr", nan)
     _write(work, "text.exr", "not an image\n")
     _write(work, "a-file", "a file where a folder is expected\n")
+    good = _write(work, "good.yaml", GOOD)
     out = ["--out", ref]
     run = ["run", "--quiet"]
-    cases = [("missing config", run + ["missing.yaml"] + out),
-             ("YAML syntax error", run + [files["syntax"]] + out),
-             ("config is not a mapping", run + [files["list"]] + out),
-             ("unknown top-level key", run + [files["key"]] + out),
-             ("unknown method", run + [files["method"]] + out),
-             ("unknown scene", run + [files["scene"]] + out),
-             ("negative spp budget", run + [files["neg"]] + out),
-             ("two budgets at once", run + [files["both"]] + out),
-             ("zero seconds budget", run + [files["zero-s"]] + out),
-             ("training fraction above 1", run + [files["frac-hi"]] + out),
-             ("negative training fraction", run + [files["frac-lo"]] + out),
-             ("zero runs", run + [files["runs0"]] + out),
-             ("budget not a multiple of the pass size", run + [files["pass"]] + out),
-             ("negative resolution scale", run + [files["scale"]] + out),
-             ("resolution too large", run + [files["huge"]] + out),
-             ("unknown method option", run + [files["option"]] + out),
-             ("method option out of range", run + [files["range"]] + out),
-             ("missing reference file", run + [files["ref-missing"]] + out),
-             ("wrong-size reference", run + [files["ref-size"]] + out),
-             ("reference with a NaN", run + [files["ref-nan"]] + out),
-             ("reference that is not an EXR", run + [files["ref-text"]] + out),
-             ("checkpoint past the budget", run + [files["ckpt"]] + out),
-             ("zero reference spp", run + [files["refspp"]] + out),
-             ("output folder under a file", run + [files["good"], "--out", "a-file/out"]),
-             ("--out with two configs", run + [files["good"], files["good"]] + out),
-             ("--set without '='", run + [files["good"], "--set", "runs"] + out),
-             ("--set with unparsable YAML", run + [files["good"], "--set", "budget={spp: "] + out),
-             ("--set of an unknown key", run + [files["good"], "--set", "budgett.spp=4"] + out),
-             ("unknown variant", ["--variant", "cuda_nope_rgb"] + run + [files["good"]] + out),
-             ("report of a folder that is no experiment", ["report", "results"]),
-             ("curve with a zero budget", ["curve", files["good"], "--spp", "0", "--out", ref]),
-             ("stress of an unknown method", ["stress", "--methods", "nope", "--out", ref]),
-             ("reference with negative spp", ["reference", "cornell-box", "--spp", "-4", "--out", ref]),
-             ("thresholds of a missing config", ["thresholds", "missing.yaml", "--out", os.path.join(ref, "t.yaml")])]
+    cases = [("missing config", run + ["missing.yaml"] + out)]
+    cases += [(name, run + [_write(work, f"bad-{k}.yaml", text)] + out) for k, (name, text) in enumerate(BAD_CONFIGS)]
+    cases += [("output folder under a file", run + [good, "--out", "a-file/out"]),
+              ("--out with two configs", run + [good, good] + out),
+              ("--set without '='", run + [good, "--set", "runs"] + out),
+              ("--set with unparsable YAML", run + [good, "--set", "budget={spp: "] + out),
+              ("--set of an unknown key", run + [good, "--set", "budgett.spp=4"] + out),
+              ("unknown variant", ["--variant", "cuda_nope_rgb"] + run + [good] + out),
+              ("report of a folder that is no experiment", ["report", "results"]),
+              ("curve with a zero budget", ["curve", good, "--spp", "0", "--out", ref]),
+              ("stress of an unknown method", ["stress", "--methods", "nope", "--out", ref]),
+              ("reference with negative spp", ["reference", "cornell-box", "--spp", "-4", "--out", ref]),
+              ("thresholds of a missing config", ["thresholds", "missing.yaml", "--out", os.path.join(ref, "t.yaml")])]
     return cases
 
 

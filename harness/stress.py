@@ -338,7 +338,8 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
     mean_ref = float(np.mean(ref)) / scale
     z = None
     if mean_ref > 0:
-        z, mean_img = z_score(image / scale, ref / scale)
+        z, mean_img = z_score(image, ref)  # z does not depend on the light's scale
+        mean_img /= scale
         if not abs(z) <= Z_MAX:
             problems.append(f"biased: image mean {mean_img:.4g} vs native {mean_ref:.4g}, z = {z:.2f}")
     elif float(np.mean(image)) != 0:

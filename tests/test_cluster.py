@@ -4,7 +4,6 @@ error line where Ray is missing."""
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import signal
 import subprocess
@@ -43,12 +42,7 @@ def _run(cfg, out, *extra, timeout=900):
 
 
 def _cells(out):
-    rows = {}
-    for name in os.listdir(os.path.join(out, "cells")):
-        if name.endswith(".json") and not name.startswith("."):
-            row = json.load(open(os.path.join(out, "cells", name)))["row"]
-            rows[row["cell"]] = row
-    return rows
+    return {key: runner.read_cell(path, key)[0]["row"] for key, path in robust.cell_files(str(out)).items()}
 
 
 @needs_ray
