@@ -244,6 +244,7 @@ def case_kill_resume(work: str | None = None, kills: int = 5, seed: int = 0, run
         if proc.returncode != 0:
             return Outcome(False, f"the uninterrupted sweep failed: {proc.stderr.strip()[-200:]}")
         expected = relmse_by_cell(whole)
+        interval = _cell_interval(whole)
         problems, stops, leftovers = [], [], 0
         for k in range(kills):
             done = len(cell_files(broken))
@@ -252,7 +253,12 @@ def case_kill_resume(work: str | None = None, kills: int = 5, seed: int = 0, run
             deadline = time.time() + 600
             while time.time() < deadline and p.poll() is None and len(cell_files(broken)) <= done:
                 time.sleep(0.02)
-            time.sleep(rng.uniform(0.0, 0.6))  # a random moment: inside a cell, a write, or between cells
+            # A random moment inside the next cell (its compute, its writes, or the gap after it),
+            # drawn against the uninterrupted run's time per cell so that a fast machine does not
+            # finish the sweep between kills; at the latest when the next cell has landed.
+            moment = time.time() + rng.uniform(0.0, interval)
+            while time.time() < moment and p.poll() is None and len(cell_files(broken)) <= done + 1:
+                time.sleep(0.005)
             if p.poll() is not None:
                 problems.append(f"kill {k + 1}: the sweep finished before it ({len(expected)} cells are too few)")
                 break
@@ -284,6 +290,13 @@ def case_kill_resume(work: str | None = None, kills: int = 5, seed: int = 0, run
         detail = (f"{len(stops)} SIGKILLs (cells done at each: {', '.join(stops)}), {leftovers} partial files "
                   f"left by them (removed on resume), {len(got)}/{len(expected)} cells equal to the uninterrupted run's")
         return Outcome(not problems, "; ".join([detail] + problems))
+
+
+def _cell_interval(out: str) -> float:
+    """Seconds between consecutive cell files of a finished sweep (their median gap)."""
+    stamps = sorted(os.path.getmtime(f) for f in cell_files(out).values())
+    gaps = np.diff(stamps)
+    return float(np.median(gaps)) if gaps.size else 0.5
 
 
 def _table_mismatch(a: str, b: str) -> list[str]:
