@@ -50,7 +50,7 @@ from methods.blocks.encodings import (DenseGrid, aux_features, frequency_encodin
 from methods.blocks.mlp import first_layer, matrices, mlp, ones, pad16
 from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch, square_to_dir_theta_torch
 from methods.blocks.torch_guide import milliseconds_per_call as ms
-from methods.blocks.training import EMA, MaskedAdam, Trainer  # noqa: F401
+from methods.blocks.training import EMA, MaskedAdam, Trainer, zero_grad  # noqa: F401
 
 TWO_PI = 2.0 * math.pi
 INPUTS = ("df", "one-blob")
@@ -82,7 +82,7 @@ class DFNetwork(nn.Module):
         self.inputs, self.blob_bins = inputs, blob_bins
         if inputs == "df":
             grid = dict(levels=grid_levels, features=grid_features, base_resolution=grid_base_resolution,
-                        per_level_scale=grid_per_level_scale, init=grid_init, wrap=grid_wrap)
+                        per_level_scale=grid_per_level_scale, init=grid_init, wrap=grid_wrap, row_sparse_grad=True)
             self.theta_grid = DenseGrid(**grid)
             self.phi_grid = DenseGrid(**grid)
             shared = self.theta_grid.n_output_dims + 16 + 3 * oneblob_bins
@@ -366,13 +366,11 @@ def time_ops(batch_sizes: Iterable[int] = (2 ** 14, 2 ** 15, 2 ** 16, 2 ** 17, 2
                 guide_sample(df.guide, x["pos"], x["wi"], x["aux"], xi[0], xi[1], mode)
 
         def df_forward():
-            for prm in df.net.parameters():
-                prm.grad = None
+            zero_grad(df.net.parameters())
             return df.loss(batch)
 
         def nrc_forward():
-            for prm in nrc.net.parameters():
-                prm.grad = None
+            zero_grad(nrc.net.parameters())
             return nrc_loss(nrc.net(*nrc._args(nrc_in)), target)
 
         row = dict(batch=b, df_infer_ms=ms(df_infer, repeats), df_guide_ms=ms(df_guide, repeats),

@@ -68,7 +68,7 @@ from methods.blocks.batches import batch_plan
 from methods.blocks.encodings import DenseGrid, one_blob, spherical_harmonics_deg2, vertex_aux
 from methods.blocks.mlp import first_layer, matrices, mlp
 from methods.blocks.torch_guide import TorchGuide, milliseconds_per_call, tensor_bytes, training_bytes
-from methods.blocks.training import MaskedAdam, Trainer
+from methods.blocks.training import MaskedAdam, Trainer, zero_grad
 
 PRESETS = {"practical": 0.5, "df-protocol": 0.3, "npm-code": 0.5}   # preset -> BSDF fraction alpha
 ACTIVATIONS = ("exp", "exp-clamp")   # straight-through clamped exp (the code) | plain clamp (ablation)
@@ -141,7 +141,7 @@ class NPMNetwork(nn.Module):
         super().__init__()
         self.lobes, self.oneblob_bins = lobes, oneblob_bins
         self.grid = DenseGrid(levels=grid_levels, features=grid_features, base_resolution=grid_base_resolution,
-                              per_level_scale=grid_per_level_scale, init=grid_init)
+                              per_level_scale=grid_per_level_scale, init=grid_init, row_sparse_grad=True)
         self.n_input_dims = self.grid.n_output_dims + 4 + 3 * oneblob_bins
         self.mlp = mlp(self.n_input_dims, width, hidden_layers, 4 * lobes)
 
@@ -478,8 +478,7 @@ def time_ops(batch_sizes=(2 ** 14, 2 ** 15, 2 ** 16, 2 ** 17, 2 ** 18), repeats:
                 vmf.mixture_log_pdf(wi, w, mu, kappa)
 
         def forward():
-            for prm in trainer.net.parameters():
-                prm.grad = None
+            zero_grad(trainer.net.parameters())
             return trainer.loss(batch)
 
         row = dict(batch=b, infer_ms=milliseconds_per_call(infer, repeats), guide_ms=milliseconds_per_call(guide, repeats),

@@ -653,6 +653,63 @@ def test_masked_adam_on_a_dense_grid_touches_only_looked_up_entries():
     assert int(opt.state[grid.table]["step"].sum()) == int(touched.sum())
 
 
+def _grid_pair(seed, levels=3):
+    """Two equal grids, one with dense and one with row-sparse gradients."""
+    torch.manual_seed(seed)
+    dense = encodings.DenseGrid(levels=levels).double()
+    rows = encodings.DenseGrid(levels=levels, row_sparse_grad=True).double()
+    rows.table.data.copy_(dense.table.data)
+    return dense, rows
+
+
+def test_row_sparse_grid_gradient_equals_the_dense_one_and_accumulates():
+    dense, rows = _grid_pair(21)
+    xs = [torch.rand(50, 3, dtype=torch.float64) for _ in range(2)]
+    gouts = [torch.randn(50, dense.n_output_dims, dtype=torch.float64) for _ in range(2)]
+    gouts[0][:, :4] = 0.0                      # level 0 gets no gradient from the first batch
+    for x, gout in zip(xs, gouts):             # two backward passes accumulate, as dense grads do
+        (dense(x) * gout).sum().backward()
+        (rows(x) * gout).sum().backward()
+    assert rows.table.grad is None
+    r, values = training.row_gradient(rows.table)
+    expected = dense.table.grad.ne(0).any(1).nonzero().squeeze(1)
+    assert torch.equal(r, expected)                                   # every touched row once, ascending
+    assert torch.allclose(values, dense.table.grad[expected], rtol=1e-12, atol=1e-15)
+    assert training.row_gradient(rows.table)[0] is r                  # reduced once, then reused
+    training.zero_grad(rows.parameters())
+    assert training.row_gradient(rows.table) is None
+
+
+@pytest.mark.parametrize("points", [6, 400])    # few rows (sparse update) and many (dense masked update)
+def test_masked_adam_on_row_sparse_gradients_matches_the_dense_path(points):
+    dense, rows = _grid_pair(22, levels=2)
+    opts = [training.MaskedAdam([{"params": [g.table], "masked": True}], lr=3e-2) for g in (dense, rows)]
+    for step in range(3):
+        x = torch.rand(points, 3, dtype=torch.float64)
+        for g, opt in zip((dense, rows), opts):
+            training.zero_grad(g.parameters())
+            g(x).pow(2).sum().backward()
+            assert opt.step() is True
+    sd, sr = opts[0].state[dense.table], opts[1].state[rows.table]
+    assert torch.equal(sd["step"], sr["step"]) and int(sr["step"].sum()) > 0
+    for key in ("exp_avg", "exp_avg_sq"):
+        assert torch.allclose(sd[key], sr[key], rtol=1e-10, atol=1e-18)
+    assert torch.allclose(dense.table, rows.table, rtol=1e-10, atol=1e-12)
+    untouched = sr["step"] == 0
+    assert torch.equal(rows.table.detach()[untouched], dense.table.detach()[untouched])
+
+
+def test_a_non_finite_row_gradient_skips_the_step():
+    _, rows = _grid_pair(23)
+    opt = training.MaskedAdam([{"params": [rows.table], "masked": True}])
+    before = rows.table.detach().clone()
+    gout = torch.ones(8, rows.n_output_dims, dtype=torch.float64)
+    gout[3, 5] = float("nan")
+    (rows(torch.rand(8, 3, dtype=torch.float64)) * gout).sum().backward()
+    assert opt.step() is False and opt.skipped_nonfinite == 1
+    assert torch.equal(rows.table.detach(), before)
+
+
 def test_masked_adam_skips_non_finite_steps():
     p = torch.nn.Parameter(torch.ones(4, 2))
     q = torch.nn.Parameter(torch.ones(3))

@@ -40,10 +40,11 @@ class _GridInterpolate(torch.autograd.Function):
     Saves just the indices and weights (not the gathered corner features)."""
 
     @staticmethod
-    def forward(ctx, table, index, weight):
+    def forward(ctx, table, index, weight, row_sparse=False):
         b, levels, corners = index.shape
         ctx.save_for_backward(index, weight)
         ctx.n_rows = table.shape[0]
+        ctx.row_sparse_table = table if row_sparse else None
         if table.device.type == "cpu":   # fused gather + weighted sum (fbgemm), no (B, L, 8, F) temporary
             out = nn.functional.embedding_bag(index.reshape(-1, corners), table,
                                               per_sample_weights=weight.reshape(-1, corners), mode="sum")
@@ -55,8 +56,14 @@ class _GridInterpolate(torch.autograd.Function):
     def backward(ctx, grad_out):
         index, weight = ctx.saved_tensors
         src = weight[..., None] * grad_out[:, :, None, :]
+        # rows and values to the table itself (training.row_gradient) while the batch's corners are
+        # at most the table's rows; past that most rows are touched and the dense gradient is cheaper
+        if ctx.row_sparse_table is not None and index.numel() <= ctx.n_rows:
+            from methods.blocks.training import add_row_gradient
+            add_row_gradient(ctx.row_sparse_table, index.reshape(-1), src.reshape(-1, src.shape[-1]))
+            return None, None, None, None
         grad_table = _scatter_add_rows(ctx.n_rows, index.reshape(-1), src.reshape(-1, src.shape[-1]))
-        return grad_table, None, None
+        return grad_table, None, None, None
 
 
 class DenseGrid(nn.Module):
@@ -69,8 +76,11 @@ class DenseGrid(nn.Module):
 
     def __init__(self, levels: int = 8, features: int = 4, base_resolution: int = 8,
                  per_level_scale: float = 1.405, init: float = 1e-4, wrap: bool = True,
-                 clamp_input: bool = True):
+                 clamp_input: bool = True, row_sparse_grad: bool = False):
         super().__init__()
+        # True: backward leaves table.grad None and gives the table its touched rows' gradients
+        # (methods.blocks.training.row_gradient), which MaskedAdam updates without a dense pass
+        self.row_sparse_grad = row_sparse_grad
         self.levels, self.features = levels, features
         self.wrap, self.clamp_input = wrap, clamp_input
         # s_l rounded to float32, the precision tiny-cuda-nn computes it in
@@ -144,7 +154,7 @@ class DenseGrid(nn.Module):
         return index, weight
 
     def interpolate(self, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        out = _GridInterpolate.apply(self.table, index, weight)
+        out = _GridInterpolate.apply(self.table, index, weight, self.row_sparse_grad and self.table.requires_grad)
         return out.reshape(index.shape[0], self.n_output_dims)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

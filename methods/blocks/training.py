@@ -12,6 +12,65 @@ import torch
 import torch.nn as nn
 
 
+# ---- row-sparse gradients of grid tables -------------------------------------------------------------
+# A dense grid's gradient touches at most batch x levels x 8 of its ~1 M rows. Written densely it costs
+# a 16 MB zero fill and scatter per table, a scan to find the touched rows and a dense (masked) Adam
+# update; a grid built with ``row_sparse_grad=True`` instead leaves ``p.grad`` None and hands its
+# backward's (row, value) pairs to the parameter itself (:func:`add_row_gradient`). They are reduced to
+# (unique touched rows, their summed gradients) once, on first use (:func:`row_gradient`), and read by
+# :class:`MaskedAdam` and the finiteness check; :func:`zero_grad` clears both kinds.
+_ROW_PARTS = "_row_grad_parts"
+
+
+def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
+    """Accumulate rows ``index`` (flat, K) with values ``src`` (K, F) into ``p``'s row gradient."""
+    parts = getattr(p, _ROW_PARTS, None)
+    if parts is None:
+        parts = []
+        setattr(p, _ROW_PARTS, parts)
+    parts.append((index.reshape(-1), src.reshape(index.numel(), -1)))
+
+
+def row_gradient(p: torch.Tensor):
+    """(rows (n,) int64 ascending, values (n, F)) of ``p``'s accumulated row gradient, or None. Rows
+    whose summed gradient is exactly zero are left out, as the dense masked update would skip them."""
+    parts = getattr(p, _ROW_PARTS, None)
+    if not parts:
+        return None
+    if len(parts) == 1 and getattr(p, "_row_grad_reduced", False):
+        return parts[0]
+    from methods.blocks.encodings import _scatter_add_rows
+    index = torch.cat([i for i, _ in parts]) if len(parts) > 1 else parts[0][0]
+    src = torch.cat([v for _, v in parts]) if len(parts) > 1 else parts[0][1]
+    n_rows = p.shape[0]
+    # unique rows without a sort: mark them, then number the marked rows in order
+    mark = torch.zeros(n_rows, dtype=torch.bool, device=p.device)
+    mark[index] = True
+    rows = mark.nonzero().squeeze(1)
+    slot = torch.empty(n_rows, dtype=torch.int32, device=p.device)
+    slot[rows] = torch.arange(rows.numel(), dtype=torch.int32, device=p.device)
+    values = _scatter_add_rows(rows.numel(), slot[index], src)
+    nonzero = values.ne(0).any(dim=1)
+    if not bool(nonzero.all()):
+        rows, values = rows[nonzero], values[nonzero]
+    parts[:] = [(rows, values)]
+    p._row_grad_reduced = True
+    return parts[0]
+
+
+def clear_row_gradient(p: torch.Tensor) -> None:
+    if getattr(p, _ROW_PARTS, None):
+        setattr(p, _ROW_PARTS, [])
+        p._row_grad_reduced = False
+
+
+def zero_grad(params) -> None:
+    """``p.grad = None`` and no row gradient, for every parameter."""
+    for p in params:
+        p.grad = None
+        clear_row_gradient(p)
+
+
 class MaskedAdam(torch.optim.Optimizer):
     """Adam with tiny-cuda-nn semantics.
 
@@ -33,7 +92,9 @@ class MaskedAdam(torch.optim.Optimizer):
         self.skipped_nonfinite = 0
 
     def _grads(self) -> list[torch.Tensor]:
-        return [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+        dense = [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+        rows = [row_gradient(p) for g in self.param_groups for p in g["params"]]
+        return dense + [r[1] for r in rows if r is not None]
 
     def grads_finite(self) -> bool:
         """All gradients finite. One float64 sum per tensor: NaN and Inf propagate, and a float64 sum of
@@ -51,10 +112,17 @@ class MaskedAdam(torch.optim.Optimizer):
         for group in self.param_groups:
             lr, (b1, b2), eps, l2 = group["lr"], group["betas"], group["eps"], group["l2"]
             for p in group["params"]:
-                if p.grad is None:
+                sparse = row_gradient(p)
+                if sparse is not None and (p.grad is not None or not group["masked"]):
+                    # both kinds on one tensor, or rows on an unmasked one: fold into a dense gradient
+                    dense = torch.zeros_like(p) if p.grad is None else p.grad
+                    p.grad = dense.index_add_(0, sparse[0], sparse[1].view((-1,) + p.shape[1:]))
+                    clear_row_gradient(p)
+                    sparse = None
+                if p.grad is None and sparse is None:
                     continue
                 g = p.grad
-                if l2:
+                if l2 and g is not None:
                     g = g.add(p, alpha=l2)
                 state = self.state[p]
                 if not state:
@@ -65,7 +133,14 @@ class MaskedAdam(torch.optim.Optimizer):
                 m, v = state["exp_avg"], state["exp_avg_sq"]
                 if group["masked"]:
                     state["calls"] = state.get("calls", 0) + 1
-                    self._masked_update(p, g, m, v, state, lr, b1, b2, eps)
+                    if sparse is not None:
+                        rows, g_r = sparse
+                        g_r = g_r.view((-1,) + p.shape[1:])
+                        if l2:
+                            g_r = g_r + l2 * p.detach().index_select(0, rows)
+                        self._rows_update(p, rows, g_r, m, v, state, lr, b1, b2, eps)
+                    else:
+                        self._masked_update(p, g, m, v, state, lr, b1, b2, eps)
                 else:
                     state["step"] += 1
                     t = state["step"]
@@ -74,6 +149,20 @@ class MaskedAdam(torch.optim.Optimizer):
                     lr_t = lr * math.sqrt(1.0 - b2 ** t) / (1.0 - b1 ** t)
                     p.addcdiv_(m, v.sqrt().add_(eps), value=-lr_t)
         return True
+
+    def _rows_update(self, p, rows, g_r, m, v, state, lr, b1, b2, eps):
+        """Adam on the given rows only (gather, update, scatter back); every other row keeps its value,
+        moments and step count."""
+        steps = state["step"]
+        table = self._lr_table(state, lr, b1, b2, p.dtype, p.device)
+        t = steps.index_select(0, rows) + 1
+        steps.index_copy_(0, rows, t)
+        m_r = m.index_select(0, rows).lerp_(g_r, 1.0 - b1)
+        v_r = v.index_select(0, rows).mul_(b2).addcmul_(g_r, g_r, value=1.0 - b2)
+        m.index_copy_(0, rows, m_r)
+        v.index_copy_(0, rows, v_r)
+        lr_t = table.index_select(0, t.long()).view((-1,) + (1,) * (p.dim() - 1))
+        p.index_copy_(0, rows, p.index_select(0, rows).addcdiv_(m_r * lr_t, v_r.sqrt().add_(eps), value=-1.0))
 
     @staticmethod
     def _lr_table(state, lr, b1, b2, dtype, device) -> torch.Tensor:
@@ -98,15 +187,7 @@ class MaskedAdam(torch.optim.Optimizer):
         shape = (-1,) + (1,) * (p.dim() - 1)
         if n_touched < self.SPARSE_BELOW * p.shape[0]:   # sparse: gather, update, scatter the touched rows only
             rows = touched.nonzero().squeeze(1)
-            g_r = g.index_select(0, rows)
-            t = steps.index_select(0, rows) + 1
-            steps.index_copy_(0, rows, t)
-            m_r = m.index_select(0, rows).lerp_(g_r, 1.0 - b1)
-            v_r = v.index_select(0, rows).mul_(b2).addcmul_(g_r, g_r, value=1.0 - b2)
-            m.index_copy_(0, rows, m_r)
-            v.index_copy_(0, rows, v_r)
-            lr_t = table.index_select(0, t.long()).view(shape)
-            p.index_copy_(0, rows, p.index_select(0, rows).addcdiv_(m_r * lr_t, v_r.sqrt().add_(eps), value=-1.0))
+            self._rows_update(p, rows, g.index_select(0, rows), m, v, state, lr, b1, b2, eps)
             return
         # dense masked update: untouched rows get moment weight 0 and lr 0, so they stay bit-identical
         steps.add_(touched.to(steps.dtype))
@@ -162,8 +243,7 @@ class Trainer:
     def guarded_step(self, loss_fn) -> dict:
         """Zero the gradients, evaluate ``loss_fn()``, back-propagate; if the loss or any gradient is
         not finite, count it and change nothing; else step every optimizer and update the EMA."""
-        for p in self.net.parameters():
-            p.grad = None
+        zero_grad(self.net.parameters())
         loss = loss_fn()
         finite = bool(torch.isfinite(loss))
         if finite:
