@@ -16,7 +16,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from harness.runner import learn_from_pass
+from harness.runner import freeze_guide, learn_from_pass
 
 
 def _timed(fn):
@@ -126,7 +126,7 @@ def bench_method(args) -> int:
         learn_from_pass(guide, res)
         updates.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    guide.end_training()
+    freeze_guide(guide)
     updates.append(time.perf_counter() - t0)
     host_bytes = sum(getattr(v, "nbytes", 0) for obj in vars(guide).values()
                      for v in (vars(obj).values() if hasattr(obj, "__dict__") else [obj]))
@@ -223,7 +223,7 @@ def bench_neural(args) -> int:
         t0 = time.perf_counter()
         learned = learn_from_pass(guide, res)
         dt = time.perf_counter() - t0
-        record_bytes = max(record_bytes, sum(a.nbytes for a in res.records.numpy().values()))
+        record_bytes = max(record_bytes, res.records.nbytes())
         parts["raytrace"] += res.stats["seconds"] - res.stats["guide_seconds"]
         parts["method_inference"] += res.stats["guide_seconds"]
         parts["cache_training"] += learned.cache_train_seconds
@@ -231,7 +231,7 @@ def bench_neural(args) -> int:
         parts["method_training"] += dt - learned.cache_seconds
     memory_training = guide.memory()
     peak_training = _peak_rss_mb()
-    frozen = guide.end_training()
+    frozen = freeze_guide(guide)
     memory_guiding = guide.memory()
     _reset_peak_rss()
     tracer.render_pass(args.spp, 1)
@@ -249,7 +249,7 @@ def bench_neural(args) -> int:
         if t_other.guide.needs_training:
             for i in range(args.train_passes):
                 learn_from_pass(t_other.guide, t_other.render_pass(args.spp, 100 + i, collect=True))
-            t_other.guide.end_training()
+            freeze_guide(t_other.guide)
         sides[other] = t_other
     sides["pt"] = Tracer(scene, tcfg)
     for tr in sides.values():

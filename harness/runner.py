@@ -239,7 +239,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             progress(cell.passes, cell.spp, cell.clock.elapsed)
         _take_snapshots(exp, guide, cell, ref)
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
-        guide.end_training()
+        freeze_guide(guide)
         _end_training_phase_memory(guide, cell)
     return _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
 
@@ -302,7 +302,7 @@ def _freeze(guide, cell: _CellTally) -> None:
     """End the guide's training, once, timed as training."""
     with cell.clock:
         t_up = time.perf_counter()
-        guide.end_training()
+        freeze_guide(guide)
         dt = time.perf_counter() - t_up
     cell.times["training"] += dt
     cell.times["training_phase"] += dt
@@ -436,6 +436,33 @@ def learn_from_pass(guide, res):
     return learned
 
 
+def freeze_guide(guide):
+    """The end of the training phase, the same everywhere: the guide frees what only training needs
+    (``end_training``), then the process hands freed memory back (Dr.Jit's allocation cache, glibc's
+    free lists, where torch's freed tensors stay), so the guiding-only phase's peak memory is its own
+    and not what training left cached. Returns ``end_training``'s result."""
+    import gc
+
+    import drjit as dr
+    result = guide.end_training()
+    gc.collect()
+    dr.flush_malloc_cache()
+    _malloc_trim()
+    return result
+
+
+def _malloc_trim() -> None:
+    import ctypes
+    import ctypes.util
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        if libc is not None and hasattr(libc, "malloc_trim"):
+            libc.malloc_trim(0)
+    except OSError:       # not glibc: nothing to trim
+        pass
+
+
 def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> None:
     """Compile every kernel of the run, identically for every method, on an instance that is thrown
     away: training passes, the freeze, render passes. A time budget shrinks passes down to 1 spp;
@@ -446,7 +473,7 @@ def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: 
         for i, size in enumerate(sizes):
             learn_from_pass(warm.guide, warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True,
                                                          moments=warm.guide.image_moments))
-        warm.guide.end_training()
+        freeze_guide(warm.guide)
     for i, size in enumerate(sizes):
         warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
 

@@ -507,13 +507,19 @@ class Tracer:
         query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
                       roughness=bsdf_roughness(v.bsdf, si, guided) if self.product else None,
                       flags=v.bsdf.flags() if self.guide.query_flags else None)
-        wo_em = dr.zeros(mi.Vector3f) if light is None else si.to_world(light.wo_local)
+        # The light direction only where the light sample can contribute (drawn, visible, non-zero):
+        # its pdf under the guide is needed for NEE's MIS weight alone, and a guide skips the
+        # evaluation on lanes given the zero vector (on door ~1 % of the lanes have such a sample).
+        lit = None if light is None else light.active & dr.any(light.weight != 0)
+        wo_em = dr.zeros(mi.Vector3f) if light is None else dr.select(lit, si.to_world(light.wo_local), 0.0)
         # A guide whose alpha is a constant lets the strategy be chosen before the call, so a host
         # guide evaluates its conditional once per lane: at its own sample or at the BSDF's.
         fixed = self.guide.fixed_bsdf_fraction
         pick = None if fixed is None else guided & (u_select >= fixed)
         g = self._guide_vertex(query, draw.u2, wo_bsdf, wo_em, guided,
                                (si, draw.bs, draw.weight, draw.f_em, draw.pdf_em, u_select), pick)
+        # whatever a guide answers at the zero vector is never used
+        g.pdf_nee = dr.zeros(mi.Float) if lit is None else dr.select(lit, g.pdf_nee, 0.0)
         bad = guided & ~(dr.isfinite(g.alpha) & dr.isfinite(g.pdf_wo) & dr.isfinite(g.pdf_bsdf)
                          & dr.isfinite(g.pdf_nee) & _finite(g.wo))
         g.pdf_wo, g.pdf_bsdf, g.pdf_nee = (dr.select(dr.isfinite(x), x, 0.0) for x in (g.pdf_wo, g.pdf_bsdf, g.pdf_nee))
@@ -615,10 +621,7 @@ class Tracer:
         if m == 0:
             return out
         take = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
-        q = Query(p=take(query.p), n=take(query.n), wi=take(query.wi),
-                  roughness=None if query.roughness is None else take(query.roughness),
-                  flags=None if query.flags is None else take(query.flags))
-        g = self.guide.vertex(q, take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m),
+        g = self.guide.vertex(query.take(idx), take(u2), take(wo_bsdf), take(wo_em), dr.full(mi.Bool, True, m),
                               pick=None if pick is None else take(pick))
         for name in ("alpha", "wo", "pdf_wo", "pdf_bsdf", "pdf_nee"):
             value = getattr(g, name)

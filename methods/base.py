@@ -60,6 +60,13 @@ class Query:
     # for a guide that must know whether the BSDF also has a delta or a transmission lobe (NPM).
     flags: Any = None
 
+    def take(self, index) -> "Query":
+        """The queries of the lanes ``index`` (a UInt32 array), e.g. a compacted batch."""
+        import drjit as dr
+        take = lambda x: None if x is None else dr.gather(type(x), x, index)  # noqa: E731
+        return Query(p=take(self.p), n=take(self.n), wi=take(self.wi), roughness=take(self.roughness),
+                     flags=take(self.flags))
+
 
 @dataclass
 class GuideVertex:
@@ -173,6 +180,21 @@ class Records:
             setattr(self, name, value)
         else:
             raise KeyError(f"unknown record field '{name}'")
+
+    def nbytes(self) -> int:
+        """Bytes of the present fields where they are held (Dr.Jit arrays), without copying them."""
+        import drjit as dr
+        total = 0
+        for name in RECORD_FIELDS:
+            value = self.get(name)
+            if value is None:
+                continue
+            if hasattr(value, "nbytes") and not hasattr(value, "torch"):   # hand-made NumPy records
+                total += int(value.nbytes)
+                continue
+            channels = len(value) if dr.depth_v(value) > 1 else 1
+            total += dr.width(value) * channels * dr.itemsize_v(value)
+        return int(total)
 
     def numpy(self) -> dict:
         """Host copies of the present fields by flat name, (N,) or (N, C) NumPy arrays (Dr.Jit gives (C, N))."""
@@ -326,7 +348,9 @@ class Guide:
 
     def vertex(self, query: Query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
         """All guide quantities of one vertex batch. ``pick`` (only with a ``fixed_bsdf_fraction``) is
-        a hint a guide may ignore: answering every lane in full is always correct. The default composes
+        a hint a guide may ignore: answering every lane in full is always correct. ``wo_nee`` is the
+        zero vector on lanes without a light sample that can contribute (none drawn, occluded, zero
+        radiance); ``pdf_nee`` is unused there, so a guide may skip those lanes. The default composes
         the three core methods."""
         wo, pdf_wo = self.sample(query, u2, active)
         return GuideVertex(alpha=self.bsdf_fraction(query, active), wo=wo, pdf_wo=pdf_wo,

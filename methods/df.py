@@ -13,7 +13,9 @@ default (``inference: jit``: :class:`JitDF`, the EMA weights exported into the t
 every training pass, MLPs as Dr.Jit cooperative vectors, no torch round trip) or in PyTorch
 (``inference: torch``, the reference path; ``auto`` picks it under a CUDA variant). DF's alpha is constant, so the tracer draws the strategy first and passes ``pick``; the θ-network runs once,
 the φ-network once at the u that will be used (the guide's sample on picked lanes, the BSDF sample's
-u otherwise), and once more at the NEE direction (NEE only). The φ-network's grid, SH and
+u otherwise), and once more at the NEE direction, only on the lanes whose light sample can contribute
+(the tracer passes the zero vector elsewhere; on the compacted Dr.Jit path those lanes form a second,
+small batch: on door ~1 % of the lanes, which took the guiding-only pass from 14.6x to 11.5x PT). The φ-network's grid, SH and
 OneBlob features are computed once and reused for the NEE pass. All rendering uses the EMA weights.
 
 Training (every training pass): the tracer's records (vertices 0..3) carry inputs, f·cos, the mixture
@@ -165,9 +167,12 @@ class JitDF:
     torch guide helpers (``guide_vertex``, ``guide_sample``, ``guide_pdf``), per lane, with no host
     round trip. Rebuilt whenever the EMA weights change (after every training pass)."""
 
-    def __init__(self, net, box, mode: str):
+    def __init__(self, net, box, mode: str, compacted: bool = False):
         from methods.blocks import jit_nn
         self.jn, self.mode = jit_nn, mode
+        # called on evaluated, compacted batches (outside the tracer's symbolic loop): the NEE φ pass
+        # may then run on a second compaction, the lanes with a light sample only
+        self.compacted = compacted
         self.n_theta, self.oneblob_bins, self.triangle_frequencies = net.n_theta, net.oneblob_bins, net.triangle_frequencies
         self.theta_pad, self.phi_pad = net.theta_pad, net.phi_pad
         self.grid = jit_nn.JitDenseGrid(net.theta_grid)          # θ and φ grids share one geometry
@@ -240,8 +245,24 @@ class JitDF:
         wo = dr.select(pick, jn.square_to_dir_theta(u, v), wo_bsdf)
         q = jn.pdf_1d(P_theta, u, mode) * jn.pdf_1d(P_phi, v, mode) * SQUARE_TO_SOLID_ANGLE
         has_light = dr.squared_norm(wo_nee) > 0.5
-        q_nee = dr.select(has_light, self.pdf_at(P_theta, enc, wo_nee), 0.0)
+        if self.compacted:
+            q_nee = self._pdf_where(has_light, query, wo_nee)
+        else:
+            q_nee = dr.select(has_light, self.pdf_at(P_theta, enc, wo_nee), 0.0)
         return wo, q, q, q_nee
+
+    def _pdf_where(self, lanes, query, wo):
+        """pdf(query, wo) on ``lanes``, 0 elsewhere, evaluated on those lanes alone (a compacted batch:
+        encoding and θ pass again, which on the few lanes with a light sample costs far less than a
+        φ pass on all of them)."""
+        import drjit as dr
+        import mitsuba as mi
+        out = dr.zeros(mi.Float, dr.width(lanes))
+        idx = dr.compress(lanes)
+        if dr.width(idx) == 0:
+            return out
+        dr.scatter(out, self.pdf(query.take(idx), dr.gather(mi.Vector3f, wo, idx)), idx)
+        return out
 
 
 class DistributionFactorization(TorchGuide):
@@ -276,7 +297,7 @@ class DistributionFactorization(TorchGuide):
         self.use_inference(c.inference if c.inputs == "df" else "torch")
 
     def build_jit(self) -> JitDF:
-        return JitDF(self.inference, self.box, self.config.interpolation)
+        return JitDF(self.inference, self.box, self.config.interpolation, compacted=self.compact_queries)
 
     # ---- setup ---------------------------------------------------------------------------------------
     @property
@@ -434,12 +455,10 @@ class DistributionFactorization(TorchGuide):
         t1 = time.perf_counter()
         self.timing["cache_train_seconds"] += t1 - t0
         cache = self.nrc.ema.module
-        with torch.inference_mode():
-            S_own = cache(*own)
-            wi_next = -b["wo"]
-            nxt = self._cache_inputs(b["next_p"], b["next_n"], wi_next, b["next_roughness"],
-                                     b["next_albedo_diffuse"], b["next_albedo_specular"])
-            S_next = cache(*nxt)
+        S_own = self.infer_in_batches(cache, own)
+        nxt = self._cache_inputs(b["next_p"], b["next_n"], -b["wo"], b["next_roughness"],
+                                 b["next_albedo_diffuse"], b["next_albedo_specular"])
+        S_next = self.infer_in_batches(cache, nxt)
         self.stats["nrc_negative_clamped"] += int(((S_next < 0).any(dim=1) & b["next_query"]).sum())
         self.timing["cache_query_seconds"] += time.perf_counter() - t1
         return rewrite_targets(b["bsdf_cos"], b["Li"], b["next_Le"], b["next_query"], S_own, S_next,

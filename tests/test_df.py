@@ -225,16 +225,44 @@ def test_vertex_batch_through_drjit_matches_host_evaluation(inference):
     V = lambda a: mi.Vector3f(a.T.copy())  # noqa: E731
     from methods.base import Query
     q = Query(p=mi.Point3f(p.T.copy()), n=V(n), wi=V(wi))
-    gv = g.vertex(q, mi.Point2f(u2.T.copy()), V(wo_b), V(wo_b), mi.Bool(True), pick=mi.Bool(pick))
+    # the tracer passes the zero vector where no light sample can contribute: pdf_nee 0 there
+    lit = rng.random(512) < 0.3
+    wo_l = np.where(lit[:, None], wo_b, 0.0).astype(np.float32)
+    gv = g.vertex(q, mi.Point2f(u2.T.copy()), V(wo_b), V(wo_l), mi.Bool(True), pick=mi.Bool(pick))
     wo = np.array(gv.wo).T
     _, pdf_s = g.sample_np(p, n, wi, u2)
     assert np.allclose(wo[pick], g.sample_np(p, n, wi, u2)[0][pick], atol=atol)
     assert np.allclose(np.array(gv.pdf_wo)[pick], pdf_s[pick], rtol=rtol)
     at_bsdf = g.pdf_np(p, n, wi, wo_b)
     assert np.allclose(np.array(gv.pdf_bsdf)[~pick], at_bsdf[~pick], rtol=rtol)
-    assert np.allclose(np.array(gv.pdf_nee), at_bsdf, rtol=rtol)        # second φ pass at the light
+    pdf_nee = np.array(gv.pdf_nee)                                       # second φ pass at the light
+    assert np.allclose(pdf_nee[lit], at_bsdf[lit], rtol=rtol) and np.all(pdf_nee[~lit] == 0)
+    if inference == "jit":   # the compacted NEE pass (the default) equals the select form the megakernel uses
+        assert g.jit_net().compacted
+        g.jit.compacted = False
+        whole = g.vertex(q, mi.Point2f(u2.T.copy()), V(wo_b), V(wo_l), mi.Bool(True), pick=mi.Bool(pick))
+        g.jit.compacted = True
+        assert np.allclose(np.array(whole.pdf_nee), pdf_nee, rtol=1e-6, atol=0)
     full = g.vertex(q, mi.Point2f(u2.T.copy()), V(wo_b), V(wo_b), mi.Bool(True))
     assert np.allclose(np.array(full.pdf_bsdf), at_bsdf, rtol=rtol) and np.allclose(np.array(full.pdf_wo), pdf_s, rtol=rtol)
+
+
+def test_cache_queries_in_batches_equal_one_call_and_record_bytes_need_no_copy():
+    """The NRC is evaluated on a pass's records INFER_ROWS at a time (memory bounded by that size, not
+    by the record count) and gives what one whole-batch call gives. Records.nbytes counts what the
+    host copies would take without making them."""
+    s, t, g = trained(passes=2)
+    records = t.render_pass(4, 900, collect=True).records
+    assert records.nbytes() == sum(a.nbytes for a in records.numpy().values()) > 0
+    b = g._select(records)
+    own = g._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"], b["albedo_specular"])
+    assert b["p"].shape[0] > 10 * 97
+    whole = g.infer_in_batches(g.nrc.ema.module, own)
+    g.INFER_ROWS = 97                                 # many batches, the last one partial
+    batched = g.infer_in_batches(g.nrc.ema.module, own)
+    assert batched.shape == whole.shape and torch.isfinite(whole).all()
+    assert torch.allclose(batched, whole, rtol=1e-5, atol=1e-7)
+    assert torch.isfinite(g._nrc_targets(b, 4)).all()   # the rewrite through the batched path
 
 
 def test_ema_weights_are_the_ones_used_for_guiding():

@@ -43,7 +43,10 @@ def training_bytes(net, optimizers) -> int:
     """Raw weights, their gradients and the optimizers' moments: what only training needs."""
     if net is None:
         return 0
-    total = tensor_bytes(net.parameters()) + tensor_bytes(p.grad for p in net.parameters() if p.grad is not None)
+    from methods.blocks.training import row_gradient
+    rows = [row_gradient(p) for p in net.parameters()]
+    total = (tensor_bytes(net.parameters()) + tensor_bytes(p.grad for p in net.parameters() if p.grad is not None)
+             + tensor_bytes(t for r in rows if r is not None for t in r))
     for opt in optimizers:
         total += tensor_bytes(x for state in opt.state.values() for x in state.values() if hasattr(x, "element_size"))
     return total
@@ -130,6 +133,21 @@ class TorchGuide(Guide):
             for module in self.modules():
                 module.to(self.device)
             self.box = tuple(x.to(self.device) for x in self.box)
+
+    #: rows per call when a network is evaluated on a whole pass's records (``infer_in_batches``):
+    #: its activations then take (rows x width) floats, not (records x width)
+    INFER_ROWS = 2 ** 18
+
+    def infer_in_batches(self, net, inputs) -> "torch.Tensor":
+        """``net(*inputs)`` under inference_mode, ``INFER_ROWS`` rows at a time, so the memory of a
+        large pass's evaluation depends on that size, not on the pass's record count."""
+        torch = self.torch
+        n = inputs[0].shape[0]
+        with torch.inference_mode():
+            if n <= self.INFER_ROWS:
+                return net(*inputs)
+            parts = [net(*(x[i:i + self.INFER_ROWS] for x in inputs)) for i in range(0, n, self.INFER_ROWS)]
+            return torch.cat(parts)
 
     # ---- Dr.Jit <-> torch ---------------------------------------------------------------------------
     def _position(self, p):
