@@ -57,8 +57,9 @@ class _GridInterpolate(torch.autograd.Function):
         index, weight = ctx.saved_tensors
         src = weight[..., None] * grad_out[:, :, None, :]
         # rows and values to the table itself (training.row_gradient) while the batch's corners are
-        # at most the table's rows; past that most rows are touched and the dense gradient is cheaper
-        if ctx.row_sparse_table is not None and index.numel() <= ctx.n_rows:
+        # at most 1.5x the table's rows; past that most rows are touched and the dense gradient is
+        # cheaper (DF step, uniform positions: rows 167 ms vs dense 205 ms at 2^14, 403 vs 306 at 2^15)
+        if ctx.row_sparse_table is not None and index.numel() <= 1.5 * ctx.n_rows:
             from methods.blocks.training import add_row_gradient
             add_row_gradient(ctx.row_sparse_table, index.reshape(-1), src.reshape(-1, src.shape[-1]))
             return None, None, None, None
