@@ -302,8 +302,9 @@ def _freeze(guide, cell: _CellTally) -> None:
     """End the guide's training, once, timed as training."""
     with cell.clock:
         t_up = time.perf_counter()
-        freeze_guide(guide)
+        guide.end_training()
         dt = time.perf_counter() - t_up
+    release_memory()   # outside the clock: housekeeping, not the method's training
     cell.times["training"] += dt
     cell.times["training_phase"] += dt
     _end_training_phase_memory(guide, cell)
@@ -441,14 +442,21 @@ def freeze_guide(guide):
     (``end_training``), then the process hands freed memory back (Dr.Jit's allocation cache, glibc's
     free lists, where torch's freed tensors stay), so the guiding-only phase's peak memory is its own
     and not what training left cached. Returns ``end_training``'s result."""
+    result = guide.end_training()
+    release_memory()
+    return result
+
+
+def release_memory() -> None:
+    """Hand freed memory back to the system: Python's cycles, Dr.Jit's allocation cache, glibc's free
+    lists. Harness housekeeping, so a cell runs it outside its budget clock (``gc.collect`` alone can
+    take a tenth of a second in a large process)."""
     import gc
 
     import drjit as dr
-    result = guide.end_training()
     gc.collect()
     dr.flush_malloc_cache()
     _malloc_trim()
-    return result
 
 
 def _malloc_trim() -> None:
