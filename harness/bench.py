@@ -16,7 +16,7 @@ import time
 import drjit as dr
 import numpy as np
 
-from harness.runner import freeze_guide, learn_from_pass
+from harness.runner import freeze_guide, learn_from_pass, release_memory
 
 
 def _timed(fn):
@@ -126,8 +126,9 @@ def bench_method(args) -> int:
         learn_from_pass(guide, res)
         updates.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    freeze_guide(guide)
+    guide.end_training()
     updates.append(time.perf_counter() - t0)
+    release_memory()
     host_bytes = sum(getattr(v, "nbytes", 0) for obj in vars(guide).values()
                      for v in (vars(obj).values() if hasattr(obj, "__dict__") else [obj]))
     rng = np.random.default_rng(0)

@@ -239,8 +239,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
             progress(cell.passes, cell.spp, cell.clock.elapsed)
         _take_snapshots(exp, guide, cell, ref)
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
-        freeze_guide(guide)
-        _end_training_phase_memory(guide, cell)
+        _freeze(guide, cell)
     return _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
 
 

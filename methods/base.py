@@ -184,13 +184,14 @@ class Records:
     def nbytes(self) -> int:
         """Bytes of the present fields where they are held (Dr.Jit arrays), without copying them."""
         import drjit as dr
+        import numpy as np
         total = 0
         for name in RECORD_FIELDS:
             value = self.get(name)
             if value is None:
                 continue
-            if hasattr(value, "nbytes") and not hasattr(value, "torch"):   # hand-made NumPy records
-                total += int(value.nbytes)
+            if isinstance(value, np.ndarray):     # hand-made records
+                total += value.nbytes
                 continue
             channels = len(value) if dr.depth_v(value) > 1 else 1
             total += dr.width(value) * channels * dr.itemsize_v(value)

@@ -675,9 +675,12 @@ def test_row_sparse_grid_gradient_equals_the_dense_one_and_accumulates():
     expected = dense.table.grad.ne(0).any(1).nonzero().squeeze(1)
     assert torch.equal(r, expected)                                   # every touched row once, ascending
     assert torch.allclose(values, dense.table.grad[expected], rtol=1e-12, atol=1e-15)
-    assert training.row_gradient(rows.table)[0] is r                  # reduced once, then reused
     training.zero_grad(rows.parameters())
     assert training.row_gradient(rows.table) is None
+    # a batch with more corners than ROW_SPARSE_UP_TO x the table's rows gets the dense gradient
+    big = torch.rand(int(encodings.ROW_SPARSE_UP_TO * rows.n_entries / (8 * rows.levels)) + 8, 3, dtype=torch.float64)
+    rows(big).sum().backward()
+    assert training.row_gradient(rows.table) is None and rows.table.grad is not None
 
 
 @pytest.mark.parametrize("points", [6, 400])    # few rows (sparse update) and many (dense masked update)

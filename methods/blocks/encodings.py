@@ -35,6 +35,13 @@ def _scatter_add_rows(n_rows: int, index: torch.Tensor, src: torch.Tensor) -> to
     return torch.zeros(n_rows, f, dtype=src.dtype, device=src.device).index_add_(0, index, src)
 
 
+#: a row-sparse grid (``DenseGrid(row_sparse_grad=True)``) hands back rows while a batch's corner count is
+#: at most this many times the table's rows, else a dense gradient (see ``_GridInterpolate.backward``).
+#: DF step, rows vs dense, interleaved, uniform positions (the worst case for rows), 2-core CPU:
+#: 180 vs 203 ms at 1.01x (2^14 records), 261 vs 245 ms at 1.52x, 292 vs 270 ms at 2.03x.
+ROW_SPARSE_UP_TO = 1.25
+
+
 class _GridInterpolate(torch.autograd.Function):
     """out[b, l] = sum_c weight[b, l, c] * table[index[b, l, c]]; the gradient goes to the table only.
     Saves just the indices and weights (not the gathered corner features)."""
@@ -56,10 +63,10 @@ class _GridInterpolate(torch.autograd.Function):
     def backward(ctx, grad_out):
         index, weight = ctx.saved_tensors
         src = weight[..., None] * grad_out[:, :, None, :]
-        # rows and values to the table itself (training.row_gradient) while the batch's corners are
-        # at most 1.5x the table's rows; past that most rows are touched and the dense gradient is
-        # cheaper (DF step, uniform positions: rows 167 ms vs dense 205 ms at 2^14, 403 vs 306 at 2^15)
-        if ctx.row_sparse_table is not None and index.numel() <= 1.5 * ctx.n_rows:
+        # rows and values to the table itself (training.add_row_gradient) while the batch's corners are
+        # at most ROW_SPARSE_UP_TO x the table's rows; past that most rows are touched and the dense
+        # gradient is as cheap
+        if ctx.row_sparse_table is not None and index.numel() <= ROW_SPARSE_UP_TO * ctx.n_rows:
             from methods.blocks.training import add_row_gradient
             add_row_gradient(ctx.row_sparse_table, index.reshape(-1), src.reshape(-1, src.shape[-1]))
             return None, None, None, None

@@ -11,37 +11,23 @@ import math
 import torch
 import torch.nn as nn
 
+from methods.blocks.encodings import _scatter_add_rows
+
 
 # ---- row-sparse gradients of grid tables -------------------------------------------------------------
 # A dense grid's gradient touches at most batch x levels x 8 of its ~1 M rows. Written densely it costs
 # a 16 MB zero fill and scatter per table, a scan to find the touched rows and a dense (masked) Adam
-# update; a grid built with ``row_sparse_grad=True`` instead leaves ``p.grad`` None and hands its
-# backward's (row, value) pairs to the parameter itself (:func:`add_row_gradient`). They are reduced to
-# (unique touched rows, their summed gradients) once, on first use (:func:`row_gradient`), and read by
-# :class:`MaskedAdam` and the finiteness check; :func:`zero_grad` clears both kinds.
-_ROW_PARTS = "_row_grad_parts"
-
-
+# update; a grid built with ``row_sparse_grad=True`` instead leaves ``p.grad`` None and gives the table
+# its touched rows and their summed gradients (:func:`add_row_gradient`), which :class:`MaskedAdam` and
+# its finiteness check read (:func:`row_gradient`); :func:`zero_grad` clears both kinds.
 def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
-    """Accumulate rows ``index`` (flat, K) with values ``src`` (K, F) into ``p``'s row gradient."""
-    parts = getattr(p, _ROW_PARTS, None)
-    if parts is None:
-        parts = []
-        setattr(p, _ROW_PARTS, parts)
-    parts.append((index.reshape(-1), src.reshape(index.numel(), -1)))
-
-
-def row_gradient(p: torch.Tensor):
-    """(rows (n,) int64 ascending, values (n, F)) of ``p``'s accumulated row gradient, or None. Rows
-    whose summed gradient is exactly zero are left out, as the dense masked update would skip them."""
-    parts = getattr(p, _ROW_PARTS, None)
-    if not parts:
-        return None
-    if len(parts) == 1 and getattr(p, "_row_grad_reduced", False):
-        return parts[0]
-    from methods.blocks.encodings import _scatter_add_rows
-    index = torch.cat([i for i, _ in parts]) if len(parts) > 1 else parts[0][0]
-    src = torch.cat([v for _, v in parts]) if len(parts) > 1 else parts[0][1]
+    """Add rows ``index`` (flat, K) with values ``src`` (K, F) to ``p``'s row gradient, kept as (unique
+    rows ascending, their sums); rows whose sum is exactly zero are left out, as the dense masked update
+    would skip them."""
+    index, src = index.reshape(-1), src.reshape(index.numel(), -1)
+    held = row_gradient(p)
+    if held is not None:                      # a second backward before the step: merge
+        index, src = torch.cat([held[0].to(index.dtype), index]), torch.cat([held[1], src])
     n_rows = p.shape[0]
     # unique rows without a sort: mark them, then number the marked rows in order
     mark = torch.zeros(n_rows, dtype=torch.bool, device=p.device)
@@ -53,15 +39,16 @@ def row_gradient(p: torch.Tensor):
     nonzero = values.ne(0).any(dim=1)
     if not bool(nonzero.all()):
         rows, values = rows[nonzero], values[nonzero]
-    parts[:] = [(rows, values)]
-    p._row_grad_reduced = True
-    return parts[0]
+    p._row_grad = (rows, values)
+
+
+def row_gradient(p: torch.Tensor):
+    """(rows (n,) int64 ascending, values (n, F)) of ``p``'s row gradient, or None."""
+    return getattr(p, "_row_grad", None)
 
 
 def clear_row_gradient(p: torch.Tensor) -> None:
-    if getattr(p, _ROW_PARTS, None):
-        setattr(p, _ROW_PARTS, [])
-        p._row_grad_reduced = False
+    p._row_grad = None
 
 
 def zero_grad(params) -> None:
