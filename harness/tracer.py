@@ -292,6 +292,10 @@ class Tracer:
             dr.sync_thread()  # kernel launches are asynchronous: wait, or "seconds" measures only the launch
         stats.update(execution=mode, nee=self.nee, seconds=time.perf_counter() - t0, n_nonfinite=n_bad,
                      samples=pixels * spp, guide_seconds=self.guide_seconds, chunks=len(chunks))
+        if collect and len(chunks) > 1:
+            # a large training pass leaves a chunk's wavefront buffers in Dr.Jit's allocation cache;
+            # hand them back before the guide's update allocates its own (render passes keep them)
+            dr.flush_malloc_cache()
         return PassResult(image=np.array(image)[..., :3], spp=spp, records=records, stats=stats,
                           moments=None if sums is None else np.array(sums).reshape(h, w, 2, 3).transpose(2, 0, 1, 3))
 
