@@ -339,7 +339,8 @@ class Guide:
         raise NotImplementedError
 
     # ---- batched fast path -------------------------------------------------------------------------
-    #: A constant BSDF-selection probability, or None when it varies per query. When set, the tracer
+    #: A constant BSDF-selection probability (a Python float, or a width-1 opaque Dr.Jit array where
+    #: the value changes during a run without recompiling), or None when it varies per query. When set, the tracer
     #: chooses the strategy *before* calling :meth:`vertex` and passes ``pick`` (True: the guide's
     #: direction will be used); the guide then needs ``pdf_wo`` only on picked lanes and ``pdf_bsdf``
     #: only on the others, which lets a conditional model run once per lane (DF's φ-network).

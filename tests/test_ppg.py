@@ -40,6 +40,60 @@ def test_stree_cube_refinement_axes_and_device_lookup():
     assert np.allclose(np.array(dsize).T, size)
 
 
+def deep_stree(depth=20, point=(0.3, 0.7, 0.55)):
+    """An S-tree over the unit cube refined ``depth`` times around ``point`` (one leaf split per
+    refinement), deeper than the lookup's start grid, plus its leaves' host boxes."""
+    st = ppg.STree.over_box([0, 0, 0], [1, 1, 1])
+    for _ in range(depth):
+        _, tree, _ = st.lookup(np.array([point]))
+        weights = np.zeros(int(st.leaf_tree.max()) + 1)
+        weights[tree[0]] = 10.0
+        source, scale = st.refine(weights, 6.0)     # the heavy leaf splits once: 10/2 <= 6
+        leaves = np.nonzero(st.child[:, 0] < 0)[0]
+        st.leaf_tree[leaves] = np.arange(len(leaves), dtype=np.int32)
+    return st
+
+
+def test_device_stree_lookup_from_start_grid_equals_host_descent_on_a_deep_tree():
+    """The lookup starts at its cell of a 2^4 grid (12 splits) and descends the rest; on a tree of
+    depth 20 it must reach the host's leaf and box size everywhere: near the deep point, uniformly,
+    and on the cell faces and the cube's faces (q = 0, 1/16, ..., 1), where rounding would show.
+    Points on a 2^-24 lattice keep the float32 device and the float64 host arithmetic exact."""
+    st = deep_stree()
+    rng = np.random.default_rng(3)
+    lattice = lambda a: np.round(a * 2 ** 24) / 2 ** 24          # noqa: E731
+    near = lattice(np.clip(np.array([0.3, 0.7, 0.55]) + rng.normal(0, 1e-4, (20000, 3)), 0, 1))
+    uniform = lattice(rng.random((20000, 3)))
+    faces = rng.integers(0, 17, (20000, 3)) / 16.0
+    mixed = np.where(rng.random((20000, 3)) < 0.5, faces, uniform)
+    x = np.concatenate([near, uniform, faces, mixed, [[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]])
+    node, host_tree, size = st.lookup(x)
+    assert st.child[node, 0].max() < 0 and np.log2(np.prod(size, axis=1)).min() == -20   # depth-20 leaves reached
+    dev = st.to_device(mi)
+    tree, dsize = ppg.device_stree_lookup(mi, dr, dev, mi.Point3f(x.T.astype(np.float32)), True, with_size=True)
+    assert np.array_equal(np.array(tree), host_tree)
+    assert np.array_equal(np.array(dsize).T, size.astype(np.float32))
+    assert np.array_equal(np.array(ppg.device_stree_lookup(mi, dr, dev, mi.Point3f(x.T.astype(np.float32)), True)),
+                          host_tree)
+
+
+def test_fixed_alpha_picks_first_and_renders_the_same_image():
+    """With a fixed α the tracer picks the strategy before asking, and PPG descends each lane's tree
+    once (the sample or the pdf at the BSDF's sample). The image must equal the one of the
+    two-descent path (the same guide, answering every lane in full)."""
+    s, t, guide = trained("cornell-box", 24, True)
+    assert guide.fixed_bsdf_fraction is not None
+
+    class Full(ppg.PPG):
+        fixed_bsdf_fraction = None
+    full = Full(bsdf_fraction=0.5)
+    t_full = Tracer(s, TracerConfig(nee=True, russian_roulette=False), full)
+    full.__dict__.update(guide.__dict__)
+    a, b = t.render_pass(8, 4321).image, t_full.render_pass(8, 4321).image
+    assert np.asarray(a).mean() > 0
+    assert np.allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
 def test_take_trees_copies_topology_and_energy():
     rng = np.random.default_rng(1)
     f = ppg.DTreeForest.single_node(3).reset(0.01)

@@ -180,3 +180,26 @@ def test_sample_pdf_is_solid_angle_density_on_the_sphere():
     p = grid_pdf(f, 0, 1024, False).reshape(1024, 1024)      # [u index, v index]
     mass = p.reshape(32, 32, 32, 32).mean(axis=(1, 3)) * 4 * np.pi / 1024
     assert chi2_pvalue(observed, mass.ravel() * n) > 1e-3
+
+
+def test_one_descent_sample_or_pdf_equals_sample_and_pdf_lane_by_lane():
+    """device_sample_or_pdf: on sample lanes the warp of device_sample (point and pdf), elsewhere
+    device_pdf at the given point, bit for bit, on deep trained trees, an empty tree and inactive
+    lanes."""
+    f = trained_forest(seed=21, n_trees=3)
+    f.total[2] = 0.0                                  # tree 2 empty: uniform
+    dev = f.to_device(mi, dr)
+    n = 200_000
+    rng = np.random.default_rng(22)
+    tree = mi.UInt32(rng.integers(0, 3, n).astype(np.uint32))
+    u2 = mi.Point2f(rng.random((2, n)).astype(np.float32))
+    uv = mi.Point2f(rng.random((2, n)).astype(np.float32))
+    pick = rng.random(n) < 0.5
+    active = rng.random(n) < 0.95
+    point, pdf = ppg.dtree.device_sample_or_pdf(mi, dr, dev, tree, u2, uv, mi.Bool(pick), mi.Bool(active))
+    s_uv, s_pdf = ppg.device_sample(mi, dr, dev, tree, u2, mi.Bool(active))
+    p_pdf = ppg.device_pdf(mi, dr, dev, tree, uv, mi.Bool(active))
+    point, pdf, s_uv, s_pdf, p_pdf = (np.array(a) for a in (point, pdf, s_uv, s_pdf, p_pdf))
+    assert np.array_equal(pdf[pick], s_pdf[pick]) and np.array_equal(point[:, pick], s_uv[:, pick])
+    assert np.array_equal(pdf[~pick], p_pdf[~pick])
+    assert np.all(pdf[~active] == 0) and np.any(pdf[~pick & active] == 0) and np.all(pdf[pick & active] > 0)

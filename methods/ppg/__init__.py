@@ -8,6 +8,12 @@ level (frontier expansion, no per-record Python loops); lookups, pdfs and sampli
 the wavefront, so PPG guides from inside the tracer's megakernel. Iterations of 1, 2, 4, ... training
 passes.
 
+What a guided vertex costs: an S-tree lookup that starts at its cell of a 16^3 grid of the tree's
+nodes at depth 12 (:meth:`STree.start_grid`; the first twelve levels are one gather), one D-tree
+descent per lane when α is fixed (the tracer picks the strategy first: the guide's sample, or the
+pdf at the BSDF's sample, :func:`device_sample_or_pdf`), and the pdf at the light direction only on
+lanes with a light sample that can contribute.
+
 Options (:class:`PPGConfig`):
 
 * ``distribution``: ``radiance`` (PPG: RGB mean of L_i, divided by the mixture pdf once);
@@ -124,7 +130,8 @@ from methods.blocks.sphere import dir_to_square_zup as dir_to_square
 from methods.blocks.sphere import dir_to_square_zup_np as dir_to_square_np
 from methods.blocks.sphere import square_to_dir_zup as square_to_dir
 from methods.blocks.sphere import square_to_dir_zup_np as square_to_dir_np
-from methods.ppg.dtree import MAX_DEPTH, MAX_NODES, DeviceForest, DTreeForest, device_pdf, device_sample, take_trees
+from methods.ppg.dtree import (MAX_DEPTH, MAX_NODES, DeviceForest, DTreeForest, device_pdf, device_sample,
+                               device_sample_or_pdf, take_trees)
 from methods.ppg.guide import (COMBINATIONS, DIRECTIONAL_FILTERS, DISTRIBUTIONS, FIREFLY_BETA_PDF, NEE_MODES,
                                SELECTION_LOSSES, SELECTIONS, SPATIAL_FILTERS, PPG, PPGConfig)
 from methods.ppg.images import (box_sum, combination_weights, iteration_variance, pixel_estimate,
@@ -135,7 +142,8 @@ from methods.ppg.stree import STree, device_stree_lookup, stree_threshold
 __all__ = [
     "PPG", "PPGConfig", "DISTRIBUTIONS", "SPATIAL_FILTERS", "DIRECTIONAL_FILTERS", "SELECTIONS", "SELECTION_LOSSES",
     "COMBINATIONS", "NEE_MODES", "FIREFLY_BETA_PDF",
-    "DTreeForest", "DeviceForest", "device_pdf", "device_sample", "take_trees", "MAX_DEPTH", "MAX_NODES",
+    "DTreeForest", "DeviceForest", "device_pdf", "device_sample", "device_sample_or_pdf", "take_trees",
+    "MAX_DEPTH", "MAX_NODES",
     "STree", "device_stree_lookup", "stree_threshold",
     "box_sum", "pixel_filter_half_width", "pixel_estimate", "iteration_variance", "combination_weights",
     "SelectionAdam",

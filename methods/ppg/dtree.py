@@ -3,8 +3,9 @@
 A :class:`DTreeForest` holds every D-tree of the SD-tree in shared NumPy pools, so that reset (refine
 and prune by energy share), build (bottom-up sums) and splatting run on the host vectorised by tree
 level rather than per tree or per record. :meth:`DTreeForest.to_device` turns a built forest into flat
-Dr.Jit arrays (:class:`DeviceForest`) for :func:`device_pdf` and :func:`device_sample`, which run
-inside the tracer's megakernel. :func:`take_trees` copies trees for the children of S-tree splits.
+Dr.Jit arrays (:class:`DeviceForest`) for :func:`device_pdf`, :func:`device_sample` and
+:func:`device_sample_or_pdf` (one descent per lane that samples or evaluates), which run inside the
+tracer's megakernel. :func:`take_trees` copies trees for the children of S-tree splits.
 
 Conventions: the square is the z-up map of :mod:`methods.blocks.sphere`, so a square density becomes
 a solid-angle density times :data:`~methods.blocks.sphere.SQUARE_TO_SOLID_ANGLE` (1/(4 pi)). A node has
@@ -276,27 +277,67 @@ def device_pdf(mi, dr, forest: DeviceForest, tree, uv, active=True):
     return dr.select(active, dr.select(nonempty, p, 1.0) * SQUARE_TO_SOLID_ANGLE, 0.0)
 
 
+def _warp_level(mi, dr, s, x, y):
+    """One level of the sample warp: the column by P(x < (s0 + s2)), the row within it by the column's
+    upper share, and (x, y) rescaled into the chosen child (float64). One division per axis: both
+    branches of a choice share the chosen denominator, so a SIMD packet pays two float64 divisions
+    per level, not six."""
+    tiny = 1e-300
+    left = mi.Float64(s[0] + s[2])
+    pick_right = x >= left
+    inv_col = 1.0 / dr.maximum(dr.select(pick_right, 1.0 - left, left), tiny)
+    x = (x - dr.select(pick_right, left, 0.0)) * inv_col
+    top = mi.Float64(dr.select(pick_right, s[1], s[0])) * inv_col
+    pick_up = y >= top
+    y = (y - dr.select(pick_up, top, 0.0)) / dr.maximum(dr.select(pick_up, 1.0 - top, top), tiny)
+    return pick_right, pick_up, x, y
+
+
+def _leaf_point(mi, dr, x, y, lo_u, lo_v, size, p, u2, nonempty, active):
+    """The end of a sampling descent: the point inside the final cell (where the remaining (x, y)
+    are uniform; clamped against rounding) and the solid-angle pdf; an empty tree is uniform."""
+    one_minus = float(np.nextafter(np.float32(1), np.float32(0)))
+    x, y = dr.clip(x, 0.0, 1.0), dr.clip(y, 0.0, 1.0)
+    u = dr.select(nonempty, mi.Float(lo_u + x * size), mi.Float(u2.x))
+    v = dr.select(nonempty, mi.Float(lo_v + y * size), mi.Float(u2.y))
+    uv = mi.Point2f(dr.clip(u, 0.0, one_minus), dr.clip(v, 0.0, one_minus))
+    return uv, dr.select(active, dr.select(nonempty, p, 1.0) * SQUARE_TO_SOLID_ANGLE, 0.0)
+
+
 def device_sample(mi, dr, forest: DeviceForest, tree, u2, active=True):
     """Warp a 2D sample through the trees: returns (square point, solid-angle pdf).
 
     One 2D sample per guided sample, rescaled level by level in float64 (about 2 bits per level), so
     the sampler's dimension count stays fixed. The column is chosen with P(u < 1/2) = (s0 + s2)/t, the
     row within it with s0/(s0 + s2) or s1/(s1 + s3). A per-lane loop that stops at the lane's leaf."""
+    # the one-descent function with every lane sampling (its selects fold away at trace time)
+    return device_sample_or_pdf(mi, dr, forest, tree, u2, u2, True, active)
+
+
+def device_sample_or_pdf(mi, dr, forest: DeviceForest, tree, u2, uv, sample_lane, active=True):
+    """One tree descent per lane that does what that lane needs: on ``sample_lane`` lanes the warp of
+    :func:`device_sample` (u2 -> square point, pdf), elsewhere the pdf of :func:`device_pdf` at ``uv``.
+    Returns (square point, solid-angle pdf); the point is meaningful on sample lanes only.
+
+    With the strategy chosen before the guide is asked, a lane uses either the guide's sample or
+    the guide's pdf at the BSDF's sample, never both; one loop whose lanes diverge only in which
+    child they take costs a SIMD packet one descent instead of two. Per lane the arithmetic is that
+    of the two functions, so both answers are bit-identical to theirs."""
     active = mi.Bool(active)
+    sample_lane = mi.Bool(sample_lane)
     nonempty = dr.gather(mi.Bool, forest.nonempty, tree, active)
     node = dr.gather(mi.UInt32, forest.root, tree, active)
-    tiny = 1e-300
 
     def body(node, x, y, lo_u, lo_v, size, p, going):
         base = node * 4
         s = [dr.gather(mi.Float, forest.share, base + i, going) for i in range(4)]
-        left = mi.Float64(s[0] + s[2])
-        pick_right = x >= left
-        x = dr.select(pick_right, (x - left) / dr.maximum(1.0 - left, tiny), x / dr.maximum(left, tiny))
-        top = dr.select(pick_right, mi.Float64(s[1]) / dr.maximum(1.0 - left, tiny),
-                        mi.Float64(s[0]) / dr.maximum(left, tiny))
-        pick_up = y >= top
-        y = dr.select(pick_up, (y - top) / dr.maximum(1.0 - top, tiny), y / dr.maximum(top, tiny))
+        right_s, up_s, x_s, y_s = _warp_level(mi, dr, s, x, y)
+        # pdf: the quadrant of the point, which doubles into the child (exact in binary)
+        right_p, up_p = x >= 0.5, y >= 0.5
+        pick_right = dr.select(sample_lane, right_s, right_p)
+        pick_up = dr.select(sample_lane, up_s, up_p)
+        x = dr.select(sample_lane, x_s, 2.0 * x - dr.select(right_p, 1.0, 0.0))
+        y = dr.select(sample_lane, y_s, 2.0 * y - dr.select(up_p, 1.0, 0.0))
         share = dr.select(pick_right, dr.select(pick_up, s[3], s[1]), dr.select(pick_up, s[2], s[0]))
         half = size * 0.5
         lo_u = dr.select(going & pick_right, lo_u + half, lo_u)
@@ -304,21 +345,16 @@ def device_sample(mi, dr, forest: DeviceForest, tree, u2, active=True):
         size = dr.select(going, half, size)
         p = dr.select(going, p * 4.0 * share, p)
         nxt = dr.gather(mi.Int32, forest.child, base + dr.select(pick_right, 1, 0) + dr.select(pick_up, 2, 0), going)
-        going &= nxt >= 0
+        going &= (nxt >= 0) & (sample_lane | (share > 0))
         return dr.select(going, mi.UInt32(nxt), node), x, y, lo_u, lo_v, size, p, going
 
     n = dr.width(node)
-    state = (node, mi.Float64(u2.x), mi.Float64(u2.y), dr.zeros(mi.Float64, n), dr.zeros(mi.Float64, n),
-             dr.full(mi.Float64, 1.0, n), dr.full(mi.Float, 1.0, n), active & nonempty)
+    state = (node, mi.Float64(dr.select(sample_lane, u2.x, uv.x)), mi.Float64(dr.select(sample_lane, u2.y, uv.y)),
+             dr.zeros(mi.Float64, n), dr.zeros(mi.Float64, n), dr.full(mi.Float64, 1.0, n),
+             dr.full(mi.Float, 1.0, n), active & nonempty)
     _, x, y, lo_u, lo_v, size, p, _ = dr.while_loop(state=state, cond=lambda *s: s[-1], body=body,
-                                                    label="dtree_sample", max_iterations=MAX_DEPTH)
-    # inside the final cell the remaining (x, y) are uniform; clamp for safety against rounding
-    one_minus = float(np.nextafter(np.float32(1), np.float32(0)))
-    x, y = dr.clip(x, 0.0, 1.0), dr.clip(y, 0.0, 1.0)
-    u = dr.select(nonempty, mi.Float(lo_u + x * size), mi.Float(u2.x))
-    v = dr.select(nonempty, mi.Float(lo_v + y * size), mi.Float(u2.y))
-    uv = mi.Point2f(dr.clip(u, 0.0, one_minus), dr.clip(v, 0.0, one_minus))
-    return uv, dr.select(active, dr.select(nonempty, p, 1.0) * SQUARE_TO_SOLID_ANGLE, 0.0)
+                                                    label="dtree_sample_or_pdf", max_iterations=MAX_DEPTH)
+    return _leaf_point(mi, dr, x, y, lo_u, lo_v, size, p, u2, nonempty, active)
 
 
 # ---- forest surgery: copies of trees (for S-tree splits) ---------------------------------------------------

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from methods.base import NEE_SAMPLE_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, Records, UpdateResult
-from methods.blocks.sphere import dir_to_square_zup, dir_to_square_zup_np, square_to_dir_zup
-from methods.ppg.dtree import MAX_DEPTH, DTreeForest, device_pdf, device_sample, take_trees
+from methods.blocks.sphere import dir_to_square_zup, square_to_dir_zup
+from methods.ppg.dtree import MAX_DEPTH, DTreeForest, device_pdf, device_sample, device_sample_or_pdf, take_trees
 from methods.ppg.images import combination_weights, pixel_estimate
 from methods.ppg.selection import SelectionAdam
 from methods.ppg.stree import STree, device_stree_lookup, stree_threshold
@@ -207,16 +207,16 @@ class PPG(Guide):
         import drjit as dr
         import mitsuba as mi
         c = self.config
-        r = {k: v.astype(np.float64) if v.dtype.kind == "f" else v for k, v in records.numpy().items()}
-        pdf, beta, fcos = r["pdf"], r["beta"], r["bsdf_cos"]
-        acc = r["Li"] * beta                     # radiance accumulated after the record
+        r = records.numpy()                      # float32 host copies; float64 only where summed below
+        pdf, beta, fcos, li = (r[k].astype(np.float64) for k in ("pdf", "beta", "bsdf_cos", "Li"))
+        acc = li * beta                          # radiance accumulated after the record
         # /reject p <= 0 and non-finite or negative acc or f·cos (not even W counts)
         valid = (np.all(np.isfinite(acc) & (acc >= 0), axis=1) & np.all(np.isfinite(fcos) & (fcos >= 0), axis=1)
                  & np.isfinite(pdf) & (pdf > 0))
         pdf = np.where(valid, pdf, 1.0)
         acc, fcos = np.where(valid[:, None], acc, 0.0), np.where(valid[:, None], fcos, 0.0)
         # anti-firefly: L_c = acc_c/β_c only where β_c·p > 1e-4 (a negligible prefix·BSDF)
-        radiance = np.where((beta * pdf[:, None] > FIREFLY_BETA_PDF) & valid[:, None], r["Li"], 0.0)
+        radiance = np.where((beta * pdf[:, None] > FIREFLY_BETA_PDF) & valid[:, None], li, 0.0)
         relative = None
         if c.distribution != "radiance":
             estimate = 0.5 if self._estimate is None else self._estimate[r["sample_index"] // (records.spp or 1)]
@@ -225,12 +225,13 @@ class PPG(Guide):
         with np.errstate(over="ignore", invalid="ignore"):
             value = np.where(valid, target / pdf, 0.0)
         weight = valid.astype(np.float64) * weight_scale
-        uv = dir_to_square_zup_np(r["wo"])
+        # the square points on the device: the float64 host map cost more than the whole splat
+        uv = np.array(dir_to_square_zup(mi, dr, records.wo)).T
         st = self._device[0]
         own = None
         if c.spatial_filter == "box":
             keep = np.nonzero(valid)[0]
-            x = r["p"][keep]
+            x = r["p"][keep].astype(np.float64)
             _, _, size = self.stree.lookup(x)
             rec, tree, share = self.stree.box_overlaps(x, size)
             self.building.splat(tree, uv[keep][rec], value[keep][rec], share * weight_scale, c.directional_filter)
@@ -252,7 +253,7 @@ class PPG(Guide):
             product = np.mean(radiance * fcos, axis=1) if relative is None else relative
             ok = valid & np.isfinite(product) & (product > 0)
             self.stats["selection_steps"] += self.selection.train(
-                np.array(own).astype(np.int64)[ok], product[ok], r["pdf_bsdf"][ok], r["pdf_guide"][ok], pdf[ok],
+                np.array(own).astype(np.int64)[ok], product[ok], r["pdf_bsdf"][ok].astype(np.float64), r["pdf_guide"][ok].astype(np.float64), pdf[ok],
                 weight[ok])
 
     def _target(self, r, radiance, fcos, relative, pdf):
@@ -358,18 +359,33 @@ class PPG(Guide):
             return dr.gather(mi.Float, self._alpha, tree, active)
         return self._alpha
 
+    @property
+    def fixed_bsdf_fraction(self):
+        """With a fixed α the tracer picks the strategy first, so :meth:`vertex` descends each lane's
+        tree once. The value is the opaque α array (1 before the first build), which changes at the
+        first build without recompiling the kernels; learned α varies per leaf: None."""
+        return self._alpha if self.config.selection == "fixed" else None
+
     def vertex(self, query, u2, wo_bsdf, wo_nee, active, pick=None) -> GuideVertex:
-        """One tree lookup serves the sample and both pdfs; PPG's α may vary per leaf, so it has no
-        ``fixed_bsdf_fraction`` and ``pick`` is never passed (accepted for the contract)."""
+        """One S-tree lookup serves the sample and both pdfs. With ``pick`` (fixed α) one D-tree
+        descent per lane gives what the lane uses: the guide's sample and its pdf where the guide was
+        picked, the pdf at the BSDF's sample elsewhere. Without it (learned α) both descents run.
+        The pdf at the light direction runs only on lanes given one (a drawn, visible light sample:
+        about 1 % of door's lanes), so on most SIMD packets its loop ends at once."""
         import drjit as dr
         import mitsuba as mi
         st, forest = self._device
         tree = device_stree_lookup(mi, dr, st, query.p, active)
-        uv, pdf_wo = device_sample(mi, dr, forest, tree, u2, active)
-        wo = square_to_dir_zup(mi, dr, uv)
-        pdf_bsdf = device_pdf(mi, dr, forest, tree, dir_to_square_zup(mi, dr, wo_bsdf), active)
-        pdf_nee = device_pdf(mi, dr, forest, tree, dir_to_square_zup(mi, dr, wo_nee), active)
-        return GuideVertex(alpha=self._alpha_at(tree, active), wo=wo, pdf_wo=pdf_wo,
+        uv_bsdf = dir_to_square_zup(mi, dr, wo_bsdf)
+        if pick is None:
+            uv, pdf_wo = device_sample(mi, dr, forest, tree, u2, active)
+            pdf_bsdf = device_pdf(mi, dr, forest, tree, uv_bsdf, active)
+        else:
+            uv, pdf_wo = device_sample_or_pdf(mi, dr, forest, tree, u2, uv_bsdf, pick, active)
+            pdf_bsdf = pdf_wo
+        lit = active & dr.any(wo_nee != 0)
+        pdf_nee = device_pdf(mi, dr, forest, tree, dir_to_square_zup(mi, dr, wo_nee), lit)
+        return GuideVertex(alpha=self._alpha_at(tree, active), wo=square_to_dir_zup(mi, dr, uv), pdf_wo=pdf_wo,
                            pdf_bsdf=pdf_bsdf, pdf_nee=pdf_nee)
 
     def bsdf_fraction(self, query, active):

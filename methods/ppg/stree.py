@@ -34,10 +34,14 @@ class STree:
     def lookup(self, x: np.ndarray):
         """(leaf node, D-tree id, leaf box size (N, 3)) for positions (N, 3)."""
         q = np.clip((x - self.lo) / self.extent, 0.0, 1.0)
-        node = np.zeros(len(x), np.int64)
-        size = np.full((len(x), 3), self.extent)
-        rows = np.arange(len(x))
-        while True:
+        node, size = self._descend(q, np.zeros(len(x), np.int64), np.full((len(x), 3), self.extent))
+        return node, self.leaf_tree[node], size
+
+    def _descend(self, q, node, size, levels=None):
+        """Descend points ``q`` (unit-cube coordinates, rescaled in place) from ``node`` to their
+        leaves, or by at most ``levels`` splits; halves ``size`` per split. Returns (node, size)."""
+        rows = np.arange(len(q))
+        for _ in range(levels) if levels is not None else iter(int, 1):
             inner = self.child[node, 0] >= 0
             if not inner.any():
                 break
@@ -47,7 +51,7 @@ class STree:
             q[rows[inner], a[inner]] = np.where(right, 2 * qa - 1, 2 * qa)[inner]
             size[rows[inner], a[inner]] *= 0.5
             node = np.where(inner, self.child[node, right.astype(np.int64)], node)
-        return node, self.leaf_tree[node], size
+        return node, size
 
     def box_overlaps(self, x: np.ndarray, size: np.ndarray):
         """The spatial box filter: every leaf overlapping the box of edge ``size`` (N, 3)
@@ -113,16 +117,38 @@ class STree:
             self.leaf_tree = np.concatenate([self.leaf_tree, new_trees.astype(np.int32)])
             self.leaf_tree[heavy] = -1
 
-    def to_device(self, mi):
+    def start_grid(self, levels: int = 4):
+        """Where a lookup can start: for each cell of a 2^levels grid over the cube (x fastest), the
+        node reached after the first 3·levels splits (or the leaf met before them), and that node's
+        box size. Splits are at midpoints with the axes cycling x, y, z from the root, so every point
+        of a cell reaches the same node, and a lookup can start there instead of at the root."""
+        side = 2 ** levels
+        i = np.arange(side ** 3)
+        q = (np.stack([i % side, (i // side) % side, i // side ** 2], axis=1) + 0.5) / side
+        node, size = self._descend(q, np.zeros(len(i), np.int64), np.full((len(i), 3), self.extent), 3 * levels)
+        return node.astype(np.int32), size
+
+    def to_device(self, mi, levels: int = 4):
+        start, size = self.start_grid(levels)
         return {"axis": mi.UInt32(self.axis.astype(np.uint32)), "child": mi.Int32(self.child.ravel()),
                 "leaf_tree": mi.Int32(self.leaf_tree), "lo": [float(c) for c in self.lo],
-                "inv_extent": 1.0 / self.extent}
+                "inv_extent": 1.0 / self.extent, "levels": levels, "start": mi.UInt32(start.astype(np.uint32)),
+                "start_size": mi.Float(size.astype(np.float32).ravel())}
 
 
 def device_stree_lookup(mi, dr, st: dict, p, active=True, with_size: bool = False):
     """D-tree id (mi.UInt32) of positions ``p`` (mi.Point3f), as :meth:`STree.lookup` (nearest leaf);
-    with ``with_size`` also the leaf's box size (mi.Vector3f), for the stochastic spatial filter."""
+    with ``with_size`` also the leaf's box size (mi.Vector3f), for the stochastic spatial filter.
+
+    The descent starts at the point's cell of :meth:`STree.start_grid` (one gather instead of the
+    first 3·levels iterations, which on door's trees were most of them); the cell's coordinates
+    scale by a power of two, so the rescaled point is exactly the one those iterations would give."""
+    side = 2 ** st["levels"]
     q = [dr.clip((p[i] - st["lo"][i]) * st["inv_extent"], 0.0, 1.0) for i in range(3)]
+    cell = [dr.minimum(mi.UInt32(q[i] * side), side - 1) for i in range(3)]
+    start = cell[0] + side * (cell[1] + side * cell[2])
+    node0 = dr.gather(mi.UInt32, st["start"], start, active)
+    q = [q[i] * side - mi.Float(cell[i]) for i in range(3)]
 
     def cond(node, qx, qy, qz, going, size):
         return going
@@ -143,9 +169,9 @@ def device_stree_lookup(mi, dr, st: dict, p, active=True, with_size: bool = Fals
             size = mi.Vector3f(*(dr.select(inner & (a == i), size[i] * 0.5, size[i]) for i in range(3)))
         return node, qx, qy, qz, inner, size
 
-    size0 = mi.Vector3f(1.0 / st["inv_extent"]) if with_size else mi.Float(0.0)
+    size0 = dr.gather(mi.Vector3f, st["start_size"], start, active) if with_size else mi.Float(0.0)
     node, _, _, _, _, size = dr.while_loop(
-        state=(dr.zeros(mi.UInt32, dr.width(q[0])), q[0], q[1], q[2], mi.Bool(active), size0),
+        state=(node0, q[0], q[1], q[2], mi.Bool(active), size0),
         cond=cond, body=body, label="stree_lookup")
     tree = mi.UInt32(dr.gather(mi.Int32, st["leaf_tree"], node, active))
     return (tree, size) if with_size else tree
