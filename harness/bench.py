@@ -118,10 +118,12 @@ def bench_method(args) -> int:
     guide = methods.create(args.method)
     tracer = Tracer(scene, TracerConfig(), guide)
     updates = []
-    records = None
+    positions = directions = None
     for i in range(args.train_passes):
         res = tracer.render_pass(args.spp, 100 + i, collect=True)
-        records = res.records
+        # the query vertices, copied before the update (a guide may release the records it learned from)
+        positions, directions = mi.Point3f(res.records.p), mi.Vector3f(res.records.wo)
+        dr.eval(positions, directions)
         t0 = time.perf_counter()
         learn_from_pass(guide, res)
         updates.append(time.perf_counter() - t0)
@@ -135,9 +137,9 @@ def bench_method(args) -> int:
     rows = []
     for log_n in range(14, 19):
         n = 2 ** log_n
-        idx = mi.UInt32(rng.integers(0, max(records.size, 1), n).astype(np.uint32))
-        q = Query(p=dr.gather(mi.Point3f, records.p, idx), n=dr.zeros(mi.Vector3f, n), wi=dr.zeros(mi.Vector3f, n))
-        wo = dr.gather(mi.Vector3f, records.wo, idx)
+        idx = mi.UInt32(rng.integers(0, max(dr.width(positions), 1), n).astype(np.uint32))
+        q = Query(p=dr.gather(mi.Point3f, positions, idx), n=dr.zeros(mi.Vector3f, n), wi=dr.zeros(mi.Vector3f, n))
+        wo = dr.gather(mi.Vector3f, directions, idx)
         u2 = mi.Point2f(rng.random((2, n)).astype(np.float32))
         dr.eval(q, wo, u2)
         times = []
@@ -221,10 +223,10 @@ def bench_neural(args) -> int:
     record_bytes = 0
     for i in range(args.train_passes):
         res = tracer.render_pass(args.spp, 100 + i, collect=True)
+        record_bytes = max(record_bytes, res.records.nbytes())   # before the update, which may release them
         t0 = time.perf_counter()
         learned = learn_from_pass(guide, res)
         dt = time.perf_counter() - t0
-        record_bytes = max(record_bytes, res.records.nbytes())
         parts["raytrace"] += res.stats["seconds"] - res.stats["guide_seconds"]
         parts["method_inference"] += res.stats["guide_seconds"]
         parts["cache_training"] += learned.cache_train_seconds

@@ -204,7 +204,7 @@ def _concat(chunks):
 def merge_records(parts, first_lanes) -> Records:
     """The records of a pass traced in chunks, as one :class:`Records`: every field concatenated in
     chunk order, ``sample_index`` moved from the chunk's lanes to the pass's (``first_lanes``), the
-    drop counts summed."""
+    drop counts summed. The parts are consumed: their fields are released as they are merged."""
     parts = [(p, f) for p, f in zip(parts, first_lanes) if p is not None]
     for rec, first in parts:
         if first and rec.size and rec.sample_index is not None:
@@ -225,5 +225,12 @@ def merge_records(parts, first_lanes) -> Records:
             value = _concat(chunks)
             dr.eval(value)
             merged.set(name, value)
+            # field by field, the chunks' copy goes as soon as it is merged (and back to the system,
+            # not into Dr.Jit's cache, whose chunk-sized blocks the merged arrays cannot reuse): the
+            # merge holds the records once plus one field, not twice (2.4 GB each at 1280x720)
+            del chunks
+            for rec in filled:
+                rec.set(name, None)
+            dr.flush_malloc_cache()
     merged.size = sum(rec.size for rec in filled)
     return merged

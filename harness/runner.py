@@ -345,6 +345,7 @@ def _run_pass(tracer, guide, cell: _CellTally, training: bool, pass_spp: int, ru
             t["training"] += dt - learned.cache_seconds
             for k, v in (res.records.counts if res.records else {}).items():
                 cell.dropped[k] = cell.dropped.get(k, 0) + int(v)
+            res.records = None    # learned from: they must not stay alive beside the next pass
     return res, learned, cell.clock.elapsed - start
 
 
@@ -433,6 +434,11 @@ def learn_from_pass(guide, res):
     learned = guide.update(res.records)
     if not isinstance(learned, UpdateResult):
         raise TypeError(f"{guide.name}.update returned {type(learned).__name__}, not methods.base.UpdateResult")
+    if res.stats.get("chunks", 1) > 1:
+        # A pass too large for one wavefront leaves gigabytes of freed buffers cached (the chunks',
+        # the update's); without handing them back the cache grows pass after pass (door at
+        # 640x360 in 4 chunks: 0.6 -> 3.5 GB resident between passes, the next pass's peak on top).
+        release_memory()
     return learned
 
 

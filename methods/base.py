@@ -369,7 +369,9 @@ class Guide:
         records (warm-up included), e.g. for a pixel estimate (VAPG)."""
 
     def update(self, records: Records) -> UpdateResult:
-        """Learn from one training pass."""
+        """Learn from one training pass. The records are the guide's for the update: the harness
+        reads only their ``counts`` afterwards, so a guide may release fields it has copied (a
+        large pass's records are gigabytes; see ``RecordTensors.take``)."""
         return UpdateResult()
 
     def combine_images(self, groups: list) -> list | None:

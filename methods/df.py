@@ -423,8 +423,7 @@ class DistributionFactorization(TorchGuide):
         if n == 0:
             return None
         self.stats["records"] += n
-        out = {name: (x[keep].float().contiguous() if x.dtype.is_floating_point else x[keep])
-               for name, x in r.items() if x is not None}
+        out = r.take(keep, lambda x: x.float().contiguous() if x.dtype.is_floating_point else x, release=True)
         out["next_query"] = out["next_query"].bool()
         out.setdefault("roughness", None)
         out.setdefault("next_roughness", None)

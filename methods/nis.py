@@ -542,8 +542,8 @@ class NeuralImportanceSampling(TorchGuide):
         if n == 0:
             return None, dropped
         self.stats["records"] += n
-        return {k: r[k][keep].float().contiguous() for k in ("p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "pdf_bsdf")}, \
-            dropped
+        return r.take(keep, lambda x: x.float().contiguous(),
+                      names=("p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "pdf_bsdf")), dropped
 
     def end_training(self) -> dict:
         """Free the optimizer's moments; the networks themselves are what guides."""

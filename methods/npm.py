@@ -419,7 +419,7 @@ class NeuralParametricMixtures(TorchGuide):
         if n == 0:
             return None, dropped
         self.stats["records"] += n
-        out = {name: x[keep].float().contiguous() for name, x in r.items() if x is not None and name != "sample_index"}
+        out = r.take(keep, lambda x: x.float().contiguous(), skip={"sample_index"})
         if out.get("pdf_guide") is None:
             out["pdf_guide"] = self.torch.zeros_like(out["pdf"])
         return out, dropped

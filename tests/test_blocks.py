@@ -43,3 +43,34 @@ def test_rec709_is_the_y_row_of_colour_science_bt709():
     rgb = np.array([[1.0, 0.0, 0.0], [0.2, 0.5, 0.9]])
     assert np.allclose(color.luminance(rgb), rgb @ np.array(color.REC709))
     assert np.allclose(color.luminance(rgb, color.REC601_LUMA), rgb @ np.array(color.REC601_LUMA))
+
+
+def test_record_tensors_convert_on_access_and_take_kept_rows_one_field_at_a_time():
+    """RecordTensors: a field becomes a tensor when first read (a membership test reads nothing),
+    absent fields are None, and take() returns the kept rows of every recorded field, each equal to
+    the eager conversion, releasing the full-size tensors as it goes."""
+    import torch
+
+    from harness.backend import init
+    from methods.base import Records
+    from methods.blocks.torch_guide import RecordTensors
+    mi = init()
+    rng = np.random.default_rng(0)
+    n = 500
+    p = rng.random((3, n)).astype(np.float32)
+    pdf = rng.random(n).astype(np.float32)
+    bounce = rng.integers(0, 5, n).astype(np.uint32)
+    rec = Records.from_fields(size=n, spp=1, p=mi.Point3f(p), pdf=mi.Float(pdf), bounce=mi.UInt32(bounce))
+    r = RecordTensors(rec, ["p", "pdf", "bounce", "Li"], "cpu")
+    assert "p" in r and "wo" not in r and not r._done and len(r) == 4
+    assert r["Li"] is None
+    keep = r["pdf"] > 0.5
+    assert set(r._done) == {"Li", "pdf"}
+    out = r.take(keep, lambda x: x.float().contiguous() if x.dtype.is_floating_point else x, skip={"bounce"})
+    assert set(out) == {"p", "pdf"} and not r._done            # every converted tensor handed over or dropped
+    mask = pdf > 0.5
+    assert torch.equal(out["p"], torch.from_numpy(p.T[mask])) and torch.equal(out["pdf"], torch.from_numpy(pdf[mask]))
+    assert rec.p is not None and rec.pdf is not None                # not released unless asked
+    only = r.take(keep, names=("bounce",), release=True)
+    assert list(only) == ["bounce"] and np.array_equal(only["bounce"].numpy().astype(np.uint32), bounce[mask])
+    assert rec.bounce is None and rec.p is not None                   # released: the taken field only

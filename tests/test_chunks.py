@@ -63,3 +63,44 @@ def test_chunk_seeds_differ_and_the_first_is_the_pass_seed():
     assert len(seeds) == 49 * 50 and chunk_seed(12, 0) == 12
     with pytest.raises(ConfigError, match="max_paths must be >= 1"):
         TracerConfig(max_paths=0)
+
+
+def test_a_chunked_training_pass_hands_cached_memory_back_and_the_runner_drops_its_records(room, monkeypatch):
+    """Memory that does not stack up pass after pass: after learning from a chunked pass the process
+    hands freed buffers back (an unchunked pass keeps its caches: its next pass reuses them), and the
+    runner drops a pass's records once the guide has learned from them, before the next pass."""
+    import weakref
+
+    import methods
+    from harness import runner
+    calls = []
+    monkeypatch.setattr(runner, "release_memory", lambda: calls.append(1))
+    guide = methods.create("npm")
+    chunked = Tracer(room, TracerConfig(max_paths=4 * 96), guide)
+    runner.learn_from_pass(guide, chunked.render_pass(4, 3, collect=True))
+    assert calls == [1]
+    whole = Tracer(room, TracerConfig(), guide)
+    runner.learn_from_pass(guide, whole.render_pass(4, 4, collect=True))
+    assert calls == [1]
+    cell = runner._CellTally(pending_spp=[], pending_sec=[])
+    res, learned, _ = runner._run_pass(chunked, guide, cell, True, 4, 11)
+    assert res.records is None and learned is not None and cell.dropped.get("kept", 0) > 0 and calls == [1, 1]
+    seen = []
+    update = guide.update
+    monkeypatch.setattr(guide, "update", lambda records: (seen.append(weakref.ref(records)), update(records))[1])
+    res, _, _ = runner._run_pass(chunked, guide, cell, True, 4, 12)
+    assert len(seen) == 1 and seen[0]() is None       # nothing else holds the records
+
+
+def test_merge_concatenates_in_chunk_order_and_releases_each_part_as_it_goes():
+    from harness.records import merge_records
+    from methods.base import Records
+    a = Records.from_fields(size=3, spp=2, pdf=mi.Float([1, 2, 3]), sample_index=mi.UInt32([0, 1, 2]),
+                            next_p=mi.Point3f([0, 1, 2], [3, 4, 5], [6, 7, 8]), counts={"kept": 3, "dropped": 1})
+    b = Records.from_fields(size=2, spp=2, pdf=mi.Float([4, 5]), sample_index=mi.UInt32([0, 1]),
+                            next_p=mi.Point3f([9, 10], [11, 12], [13, 14]), counts={"kept": 2})
+    m = merge_records([a, None, b], first_lanes=[0, 6, 10])
+    assert m.size == 5 and m.counts == {"kept": 5, "dropped": 1}
+    assert np.array_equal(np.array(m.pdf), [1, 2, 3, 4, 5]) and np.array_equal(np.array(m.sample_index), [0, 1, 2, 10, 11])
+    assert np.array_equal(np.array(m.get("next_p"))[0], [0, 1, 2, 9, 10])
+    assert all(r.get(k) is None for r in (a, b) for k in ("pdf", "sample_index", "next_p"))

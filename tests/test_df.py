@@ -317,6 +317,8 @@ def test_bad_records_are_dropped_counted_and_never_reach_the_networks():
                   size=n, spp=1)
     g.update(rec)
     assert g.stats["dropped_nonfinite"] == 40 and g.stats["df_steps"] > 0 and g.stats["nrc_steps"] > 0
+    # the update released the record arrays it copied (the harness reads only counts afterwards)
+    assert rec.get("p") is None and rec.get("next_p") is None and rec.size == n
     for module in (g.trainer.net, g.inference):
         assert all(torch.isfinite(prm).all() for prm in module.parameters())
     p, nn, wi = queries(16)

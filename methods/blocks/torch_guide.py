@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -50,6 +51,61 @@ def training_bytes(net, optimizers) -> int:
     for opt in optimizers:
         total += tensor_bytes(x for state in opt.state.values() for x in state.values() if hasattr(x, "element_size"))
     return total
+
+
+class RecordTensors(Mapping):
+    """A pass's record fields as torch tensors (N,) or (N, C), converted on first access (None where
+    not recorded). :meth:`take` copies the rows a guide keeps one field at a time, dropping each
+    full-size tensor as soon as its rows are copied: a pass's records are never held twice over in
+    torch (door at 1280x720 and 4 spp: 6.2M records in the first pass, 13.5M once DF-L guides, 1.1-2.4 GB
+    per copy)."""
+
+    def __init__(self, records, names, device):
+        self._records, self._names, self._device, self._done = records, list(names), device, {}
+
+    def _convert(self, name):
+        value = self._records.get(name)
+        if value is None:
+            return None
+        x = value.torch().to(self._device)
+        return x.T if x.ndim == 2 else x
+
+    def __getitem__(self, name):
+        if name not in self._names:
+            raise KeyError(name)
+        if name not in self._done:
+            self._done[name] = self._convert(name)
+        return self._done[name]
+
+    def __contains__(self, name):      # a membership test must not convert
+        return name in self._names
+
+    def __iter__(self):
+        return iter(self._names)
+
+    def __len__(self):
+        return len(self._names)
+
+    def take(self, keep, convert=lambda x: x, names=None, skip=(), release: bool = False) -> dict:
+        """{name: convert(field[keep])} for the recorded fields among ``names`` (default all) except
+        ``skip``; each field's full-size tensor is released once its kept rows are copied. With
+        ``release`` the Records' own (Dr.Jit) copy of each taken field goes too, handed back to the
+        system: the harness reads only a pass's ``counts`` after the update, so a guide that has its
+        rows need not hold the pass twice (2.4 GB per copy at 1280x720 once DF-L guides)."""
+        out = {}
+        for name in (self._names if names is None else names):
+            if name in skip:
+                continue
+            x = self._done.pop(name, None) if name in self._done else self._convert(name)
+            if x is not None:
+                out[name] = convert(x[keep])
+                if release:
+                    self._records.set(name, None)
+            del x
+        if release:
+            import drjit as dr
+            dr.flush_malloc_cache()   # freed Dr.Jit blocks would otherwise stay cached, unusable by torch
+        return out
 
 
 class TorchGuide(Guide):
@@ -171,15 +227,10 @@ class TorchGuide(Guide):
         return self.torch.as_tensor(np.asarray(a, np.float32), device=self.device)
 
     # ---- records ------------------------------------------------------------------------------------
-    def record_tensors(self, records, names) -> dict:
-        """The named record fields as torch tensors, (N,) or (N, C); None where not recorded."""
-        def tensor(name):
-            value = records.get(name)
-            if value is None:
-                return None
-            x = value.torch().to(self.device)
-            return x.T if x.ndim == 2 else x
-        return {name: tensor(name) for name in names}
+    def record_tensors(self, records, names) -> RecordTensors:
+        """The named record fields as torch tensors, (N,) or (N, C); None where not recorded.
+        Converted on first access; :meth:`RecordTensors.take` copies the kept rows field by field."""
+        return RecordTensors(records, names, self.device)
 
     def begin_update(self, records):
         """The start every training pass shares: count it, take its usable records (the subclass's
