@@ -197,11 +197,12 @@ class Records:
             total += dr.width(value) * channels * dr.itemsize_v(value)
         return int(total)
 
-    def numpy(self) -> dict:
-        """Host copies of the present fields by flat name, (N,) or (N, C) NumPy arrays (Dr.Jit gives (C, N))."""
+    def numpy(self, names=None) -> dict:
+        """Host copies of the present fields by flat name (of ``names`` only, if given), (N,) or (N, C)
+        NumPy arrays (Dr.Jit gives (C, N))."""
         import numpy as np
         out = {}
-        for name in RECORD_FIELDS:
+        for name in (RECORD_FIELDS if names is None else names):
             value = self.get(name)
             if value is not None:
                 a = np.array(value)

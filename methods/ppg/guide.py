@@ -207,7 +207,10 @@ class PPG(Guide):
         import drjit as dr
         import mitsuba as mi
         c = self.config
-        r = records.numpy()                      # float32 host copies; float64 only where summed below
+        # float32 host copies of what the host reads (not wo: the square points come from the
+        # device), float64 only where summed below
+        host = {"pdf", "beta", "bsdf_cos", "Li", "sample_index", "pdf_bsdf", "pdf_guide"}
+        r = records.numpy(host | ({"p"} if c.spatial_filter == "box" else set()))
         pdf, beta, fcos, li = (r[k].astype(np.float64) for k in ("pdf", "beta", "bsdf_cos", "Li"))
         acc = li * beta                          # radiance accumulated after the record
         # /reject p <= 0 and non-finite or negative acc or f·cos (not even W counts)
@@ -253,8 +256,8 @@ class PPG(Guide):
             product = np.mean(radiance * fcos, axis=1) if relative is None else relative
             ok = valid & np.isfinite(product) & (product > 0)
             self.stats["selection_steps"] += self.selection.train(
-                np.array(own).astype(np.int64)[ok], product[ok], r["pdf_bsdf"][ok].astype(np.float64), r["pdf_guide"][ok].astype(np.float64), pdf[ok],
-                weight[ok])
+                np.array(own).astype(np.int64)[ok], product[ok], r["pdf_bsdf"][ok].astype(np.float64),
+                r["pdf_guide"][ok].astype(np.float64), pdf[ok], weight[ok])
 
     def _target(self, r, radiance, fcos, relative, pdf):
         """The value whose integral the tree learns, before the division by p."""

@@ -41,7 +41,9 @@ class STree:
         """Descend points ``q`` (unit-cube coordinates, rescaled in place) from ``node`` to their
         leaves, or by at most ``levels`` splits; halves ``size`` per split. Returns (node, size)."""
         rows = np.arange(len(q))
-        for _ in range(levels) if levels is not None else iter(int, 1):
+        done = 0
+        while levels is None or done < levels:
+            done += 1
             inner = self.child[node, 0] >= 0
             if not inner.any():
                 break
