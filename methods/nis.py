@@ -29,6 +29,13 @@ mapped to world directions by the equal-area cylindrical map, as a path guide on
 * **Selection**: a fixed α (``selection: fixed``) or a network of the conditioner's shape on the
   context: α = α_min + (1 - 2α_min)·σ(s), α_min = 0.05 (``learned``), trained through the same loss.
 
+* **Rendering**: on the LLVM backend the flow answers the tracer's queries inside its Dr.Jit kernels
+  (``inference: jit``, the default there; :class:`JitNIS`, the weights exported after every
+  training pass): the same formulas in float32 as the torch path, which stays the reference
+  (``inference: torch``, and the default under CUDA, where torch runs on the GPU). Lanes are
+  compacted by what they ask (sample or density, with or without a light sample), so each lane's
+  context share of the first layers, half of a pass's multiply-adds, is computed once for its passes.
+
 Presets (``preset``; explicit keys win): ``cpu`` (the default here: PQ, 3x64 MLP, fixed α = 0.5, 2^14
 records per step), ``gpu`` (the spec's default for a GPU: the U-Net, learned α, 2^16 records per step;
 on the 2-core CPU a U-Net step at 2^16 costs about 18 s, which is why it is not the default here) and
@@ -66,6 +73,7 @@ CONDITIONERS = ("mlp", "unet")
 LOSSES = ("kl", "chi2")
 TARGETS = ("product", "radiance")
 SELECTIONS = ("fixed", "learned")
+INFERENCE = ("auto", "jit", "torch")
 
 
 # ==== couplings ===========================================================================================
@@ -275,6 +283,262 @@ def square_to_dir(u):
     return square_to_dir_theta_torch(u[:, 1], u[:, 0])
 
 
+# ==== the flow inside the tracer's Dr.Jit kernels ========================================================
+def _jit_pick(values: list, mask_of_k, n: int):
+    """Per lane, values[b] for the largest b in 0..n-1 with mask_of_k(b) true (mask_of_k(0) is taken as
+    true): over monotone knots this is searchsorted's bin, found by one select chain."""
+    import drjit as dr
+    out = values[0]
+    for k in range(1, n):
+        out = dr.select(mask_of_k(k), values[k], out)
+    return out
+
+
+def _jit_cumulative(parts: list) -> list:
+    """[0, p_0, p_0 + p_1, ..., Σ_{j<K-1} p_j, 1]: knots from K parts, the last exactly 1."""
+    import drjit as dr
+    import mitsuba as mi
+    zero = dr.zeros(mi.Float, dr.width(parts[0]))
+    out, acc = [zero], None
+    for x in parts[:-1]:
+        acc = x if acc is None else acc + x
+        out.append(acc)
+    return out + [zero + 1.0]
+
+
+class JitNIS:
+    """The coupling flow (and the learned selection network) exported for evaluation inside the
+    tracer's Dr.Jit kernels (:mod:`methods.blocks.jit_nn`): the same one-blob context, conditioners,
+    spline couplings and square map as :class:`CouplingFlow` and the torch render path, per lane, in
+    float32. Called on evaluated, compacted batches: the sampling lanes (the inverse pass), the lanes
+    that need the density at the BSDF's direction and those with a light sample (forward passes) are
+    each compacted into their own batch, because a lane runs the layers in one order or the other.
+    Rebuilt after every training pass."""
+
+    def __init__(self, guide):
+        from methods.blocks import jit_nn
+        self.jn, c, flow = jit_nn, guide.config, guide.flow
+        self.coupling, self.bins, self.blob_bins = flow.coupling, flow.bins, flow.blob_bins
+        self.w_min, self.m_min, self.soft_clip = flow.w_min, flow.m_min, flow.soft_clip
+        self.position = jit_nn.BoxMap(guide.box)
+        k = self.blob_bins
+        # every conditioner's first layer on the context columns stacked into one matrix: one product
+        # per lane gives each layer's share of it (``CouplingFlow.context_pre``)
+        import torch
+        self.widths = [net.first.out_features for net in flow.nets]
+        self.context_first = jit_nn.JitLinears([(torch.cat([net.first.weight[:, k:] for net in flow.nets]),
+                                                 torch.cat([net.first.bias for net in flow.nets]))])
+        self.blob_first = jit_nn.JitLinears([(net.first.weight[:, :k], None) for net in flow.nets])
+        self.rests = [self._rest(net) for net in flow.nets]
+        self.selector = None
+        if guide.selector is not None:   # the learned selection network sees the context alone
+            self.selector = (jit_nn.JitLinears([(guide.selector.first.weight, guide.selector.first.bias)]),
+                             self._rest(guide.selector))
+        self.alpha_min, self.alpha = float(c.alpha_min), float(c.bsdf_fraction)
+        self.nbytes = (self.context_first.nbytes + self.blob_first.nbytes + sum(r[1].nbytes for r in self.rests)
+                       + (self.selector[0].nbytes + self.selector[1][1].nbytes if self.selector else 0))
+
+    # ---- conditioners -----------------------------------------------------------------------------------
+    def _rest(self, net):
+        """(kind, packed layers) of a conditioner after its first layer."""
+        jn = self.jn
+        if isinstance(net, UNetConditioner):
+            layers = list(net.down) + list(net.up) + [net.out]
+            return "unet", jn.JitLinears([(m.weight, m.bias) for m in layers]), len(net.down)
+        hidden = [m for m in net.hidden if isinstance(m, nn.Linear)]
+        return "mlp", jn.JitLinears([(m.weight, m.bias) for m in hidden + [net.out]]), len(hidden)
+
+    def _apply_rest(self, rest, h):
+        """``MLPConditioner.rest`` / ``UNetConditioner.rest`` on the cooperative vector h."""
+        jn = self.jn
+        kind, L, n = rest
+        if kind == "mlp":
+            for i in range(n):
+                h = L.apply(i, jn.relu(h))
+            return list(L.apply(n, jn.relu(h)))
+        skips = []
+        for i in range(n):                       # encoder
+            skips.append(h)
+            h = L.apply(i, jn.relu(h))
+        skips = skips[1:][::-1]
+        h = L.apply(n, jn.relu(h))               # decoder, skips joined by concatenation
+        for i, skip in enumerate(skips):
+            h = L.apply(n + 1 + i, jn.relu(jn.coop(list(h) + list(skip))))
+        return list(L.apply(2 * n, jn.relu(h)))
+
+    # ---- inputs -----------------------------------------------------------------------------------------
+    def square(self, d):
+        """World directions -> (u0, u1) = (φ/2π, (1 - z)/2), clamped into [0, 1 - 2⁻²⁴] (``dir_to_square``)."""
+        import drjit as dr
+        u1, u0 = self.jn.dir_to_square_theta(d)
+        return dr.clip(u0, 0.0, ONE_MINUS), dr.clip(u1, 0.0, ONE_MINUS)
+
+    def context_features(self, query) -> list:
+        """One-blob features of the position in the scene box and of wi and n on the square (``_context``)."""
+        import drjit as dr
+        values = [dr.clip(x, 0.0, 1.0) for x in self.position(query.p)]
+        values += list(self.square(query.wi)) + list(self.square(query.n))
+        return self.jn.one_blob_gaussian(values, self.blob_bins)
+
+    def context(self, query) -> list:
+        """Each conditioner's first-layer share of the context, bias included (``context_pre``)."""
+        pre = list(self.context_first.apply(0, self.jn.coop(self.context_features(query))))
+        parts, start = [], 0
+        for w in self.widths:
+            parts.append(pre[start:start + w])
+            start += w
+        return parts
+
+    def bsdf_fraction(self, query):
+        """α: the fixed fraction, or α_min + (1 - 2α_min)·σ(s) of the selection network (``_alpha``)."""
+        import drjit as dr
+        import mitsuba as mi
+        if self.selector is None:
+            return dr.full(mi.Float, self.alpha, dr.width(query.p))
+        first, rest = self.selector
+        s = self._apply_rest(rest, first.apply(0, self.jn.coop(self.context_features(query))))[0]
+        return self.alpha_min + (1.0 - 2.0 * self.alpha_min) / (1.0 + dr.exp(-s))
+
+    # ---- couplings --------------------------------------------------------------------------------------
+    def _spline(self, layer: int, pre: list, x_a):
+        """The coupling's knots from its conditioner: PQ (W, V, X, S) or PL (Q, S) as lists of K (K + 1)."""
+        import drjit as dr
+        jn, K = self.jn, self.bins
+        h = jn.coop(pre) + self.blob_first.apply(layer, jn.coop(jn.one_blob_gaussian([x_a], self.blob_bins)))
+        raw = self._apply_rest(self.rests[layer], h)
+        if self.coupling == "pl":
+            Q = [self.m_min + (1.0 - K * self.m_min) * q for q in jn.softmax(raw)]
+            return Q, _jit_cumulative(Q)
+        W = [self.w_min + (1.0 - K * self.w_min) * w for w in jn.softmax(raw[:K])]
+        raw_v = [10.0 * dr.tanh(v * 0.1) for v in raw[K:]] if self.soft_clip else raw[K:]
+        top = raw_v[0]
+        for v in raw_v[1:]:
+            top = dr.maximum(top, v)
+        E = [dr.exp(v - top) for v in raw_v]
+        trapezoids = [0.5 * (E[j] + E[j + 1]) * W[j] for j in range(K)]
+        area = trapezoids[0]
+        for a in trapezoids[1:]:
+            area = area + a
+        inv = 1.0 / area
+        V = [e * inv for e in E]
+        return W, V, _jit_cumulative(W), _jit_cumulative([0.5 * (V[j] + V[j + 1]) * W[j] for j in range(K)])
+
+    def _forward(self, x, knots):
+        """(C(x), log C'(x)) of one coupling (``pq_forward`` / ``pl_forward``)."""
+        import drjit as dr
+        import mitsuba as mi
+        K = self.bins
+        if self.coupling == "pl":
+            Q, S = knots
+            b = dr.clip(dr.floor(x * K), 0, K - 1)
+            t = x * K - b
+            bi = mi.Int32(b)
+            Q_b = _jit_pick(Q, lambda k: bi >= k, K)
+            S_b, S_n = _jit_pick(S, lambda k: bi >= k, K), _jit_pick(S[1:], lambda k: bi >= k, K)
+            return dr.select(t >= 1.0, S_n, S_b + t * Q_b), math.log(K) + dr.log(Q_b)
+        W, V, X, S = knots
+        at = lambda k: X[k] <= x  # noqa: E731
+        W_b, V_b, V_n = _jit_pick(W, at, K), _jit_pick(V, at, K), _jit_pick(V[1:], at, K)
+        X_b, S_b, S_n = _jit_pick(X, at, K), _jit_pick(S, at, K), _jit_pick(S[1:], at, K)
+        t = dr.clip((x - X_b) / W_b, 0.0, 1.0)
+        y = dr.clip(S_b + W_b * (t * V_b + 0.5 * t * t * (V_n - V_b)), 0.0, 1.0)
+        return dr.select(t >= 1.0, S_n, y), dr.log(V_b + t * (V_n - V_b))
+
+    def _inverse(self, y, knots):
+        """(C⁻¹(y), log C' there) of one coupling (``pq_inverse`` / ``pl_inverse``)."""
+        import drjit as dr
+        K = self.bins
+        if self.coupling == "pl":
+            Q, S = knots
+            at = lambda k: S[k] <= y  # noqa: E731
+            S_b, Q_b = _jit_pick(S, at, K), _jit_pick(Q, at, K)
+            b = _jit_pick([float(k) for k in range(K)], at, K)
+            t = dr.clip((y - S_b) / Q_b, 0.0, 1.0)
+            return (b + t) * (1.0 / K), math.log(K) + dr.log(Q_b)
+        W, V, X, S = knots
+        at = lambda k: S[k] <= y  # noqa: E731
+        W_b, V_b, V_n = _jit_pick(W, at, K), _jit_pick(V, at, K), _jit_pick(V[1:], at, K)
+        X_b, S_b = _jit_pick(X, at, K), _jit_pick(S, at, K)
+        a2, a1, a0 = 0.5 * W_b * (V_n - V_b), W_b * V_b, S_b - y
+        root = dr.sqrt(dr.maximum(a1 * a1 - 4.0 * a2 * a0, 0.0))
+        t = dr.clip(-2.0 * a0 / (a1 + root), 0.0, 1.0)
+        return X_b + t * W_b, dr.log(V_b + t * (V_n - V_b))
+
+    # ---- the flow ---------------------------------------------------------------------------------------
+    def log_density(self, pre, u0, u1):
+        """log q_u(u0, u1): the layers forward (``CouplingFlow.log_density``)."""
+        log_q = None
+        for layer in range(len(self.rests)):
+            if CouplingFlow.transformed(layer) == 1:
+                u1, lq = self._forward(u1, self._spline(layer, pre[layer], u0))
+            else:
+                u0, lq = self._forward(u0, self._spline(layer, pre[layer], u1))
+            log_q = lq if log_q is None else log_q + lq
+        return log_q
+
+    def invert(self, pre, z0, z1):
+        """(u0, u1, log q_u) from latent points: the layers' inverses, last first (``CouplingFlow.sample``)."""
+        log_q = None
+        for layer in reversed(range(len(self.rests))):
+            if CouplingFlow.transformed(layer) == 1:
+                z1, lq = self._inverse(z1, self._spline(layer, pre[layer], z0))
+            else:
+                z0, lq = self._inverse(z0, self._spline(layer, pre[layer], z1))
+            log_q = lq if log_q is None else log_q + lq
+        return z0, z1, log_q
+
+    # ---- the guide's questions, on one batch each ---------------------------------------------------
+    def _sample(self, pre, u2):
+        import drjit as dr
+        u0, u1, log_q = self.invert(pre, dr.clip(u2.x, 0.0, ONE_MINUS), dr.clip(u2.y, 0.0, ONE_MINUS))
+        return self.jn.square_to_dir_theta(u1, u0), dr.exp(log_q - LOG_4PI)
+
+    def _pdf(self, pre, wo):
+        import drjit as dr
+        return dr.exp(self.log_density(pre, *self.square(wo)) - LOG_4PI)
+
+    def sample(self, query, u2):
+        """(wo, q_Ω(wo)) from the uniforms u2 (``sample_torch``)."""
+        return self._sample(self.context(query), u2)
+
+    def pdf(self, query, wo):
+        """q_Ω(wo) in solid angle (``log_pdf_torch``)."""
+        return self._pdf(self.context(query), wo)
+
+    def vertex(self, query, u2, wo_bsdf, wo_nee, pick):
+        """(alpha, wo, pdf_wo, pdf_bsdf, pdf_nee) as the torch path's ``vertex``: the inverse pass on the
+        sampling lanes (every lane without ``pick``), the forward pass at the BSDF's direction on the
+        others (on every lane without ``pick``) and at the light direction where one was sampled (the
+        tracer hands the zero vector elsewhere); zeros where a pass did not run.
+
+        A lane runs its layers in one order or the other, so lanes are compacted into batches that
+        share their work: sampling or not, times light sample or not. Within a batch the context's
+        share of the first layers (half of a pass's multiply-adds) is computed once for the lane's
+        two passes."""
+        import drjit as dr
+        import mitsuba as mi
+        m = dr.width(u2)
+        wo, pdf_wo, pdf_b, pdf_n = mi.Vector3f(wo_bsdf), *(dr.zeros(mi.Float, m) for _ in range(3))
+        lit = dr.squared_norm(wo_nee) > 0.5
+        everything = pick is None
+        for sampling in ((True,) if everything else (True, False)):
+            base = dr.full(mi.Bool, True, m) if everything else (pick if sampling else ~pick)
+            for with_light in (True, False):
+                rows = dr.compress(base & (lit if with_light else ~lit))
+                if dr.width(rows) == 0:
+                    continue
+                pre = self.context(query.take(rows))
+                if sampling:
+                    wo_g, q_g = self._sample(pre, dr.gather(mi.Point2f, u2, rows))
+                    dr.scatter(wo, wo_g, rows)
+                    dr.scatter(pdf_wo, q_g, rows)
+                if everything or not sampling:
+                    dr.scatter(pdf_b, self._pdf(pre, dr.gather(mi.Vector3f, wo_bsdf, rows)), rows)
+                if with_light:
+                    dr.scatter(pdf_n, self._pdf(pre, dr.gather(mi.Vector3f, wo_nee, rows)), rows)
+        return self.bsdf_fraction(query), wo, pdf_wo, pdf_b, pdf_n
+
+
 # ==== losses ==============================================================================================
 def mixture_log_pdf(log_q_theta, pdf_bsdf, alpha):
     """log(α·p_b + (1 - α)·q_θ) in log space (p_b = 0 gives -inf inside, harmlessly)."""
@@ -324,6 +588,7 @@ class NISConfig(GuideConfig):
     min_mass: float = 1e-4               # PL bin-mass floor
     min_width: float = 1e-3              # PQ bin-width floor
     seed: int = 0
+    inference: str = "auto"              # jit (in the tracer's kernels) | torch (host batches) | auto: jit on LLVM
 
     # 10x the paper's rate (1e-3): larger ones are untested; stress trains long at these
     MAX_LEARNING_RATES: ClassVar[dict] = {"lr": 1e-2}
@@ -335,7 +600,7 @@ class NISConfig(GuideConfig):
             if getattr(self, key) is None:
                 object.__setattr__(self, key, value)
         for key, options in (("coupling", COUPLINGS), ("conditioner", CONDITIONERS), ("loss", LOSSES),
-                             ("target", TARGETS), ("selection", SELECTIONS)):
+                             ("target", TARGETS), ("selection", SELECTIONS), ("inference", INFERENCE)):
             if getattr(self, key) not in options:
                 raise ConfigError(f"{key} must be one of {', '.join(options)}, got '{getattr(self, key)}'")
         if not 0.0 < float(self.bsdf_fraction) < 1.0:
@@ -380,9 +645,17 @@ class NeuralImportanceSampling(TorchGuide):
                       "skipped_zero_weight_steps": 0, "skipped_passes": 0, "clipped_steps": 0}
         self.last_loss = math.nan
         self.frozen = False
+        self.use_inference(c.inference)   # in the tracer's kernels (default on LLVM) or host torch batches
+
+    def build_jit(self) -> JitNIS:
+        return JitNIS(self)
 
     def modules(self) -> list:
         return [m for m in (self.flow, self.selector) if m is not None]
+
+    def prepare(self, scene, analysis=None) -> None:
+        super().prepare(scene, analysis)
+        self.refresh_jit()   # the scene box is part of the exported inputs
 
     @property
     def fixed_bsdf_fraction(self):
@@ -419,6 +692,9 @@ class NeuralImportanceSampling(TorchGuide):
         """One flow pass per lane for the strategy that will be used (the inverse on lanes that take the
         guide's sample, the forward pass at the BSDF's direction on the others, given ``pick``), and the
         forward pass at the light direction where a light was sampled, batched with the BSDF one."""
+        if not self.host:
+            alpha, wo, pdf_wo, pdf_b, pdf_l = self.jit_net().vertex(query, u2, wo_bsdf, wo_nee, pick)
+            return GuideVertex(alpha=alpha, wo=wo, pdf_wo=pdf_wo, pdf_bsdf=pdf_b, pdf_nee=pdf_l)
         with torch.inference_mode():
             ctx = self._context(self._vec(query.p), self._vec(query.wi), self._vec(query.n))
             pre = self.flow.context_pre(ctx)
@@ -447,10 +723,14 @@ class NeuralImportanceSampling(TorchGuide):
         return GuideVertex(alpha=f(alpha), wo=self._to_mi_vec(wo), pdf_wo=f(pdf_wo), pdf_bsdf=f(pdf_b), pdf_nee=f(pdf_l))
 
     def bsdf_fraction(self, query, active):
+        if not self.host:
+            return self.jit_net().bsdf_fraction(query)
         with torch.inference_mode():
             return self._to_mi(self._alpha(self._context(self._vec(query.p), self._vec(query.wi), self._vec(query.n))))
 
     def sample(self, query, u2, active):
+        if not self.host:
+            return self.jit_net().sample(query, u2)
         with torch.inference_mode():
             pre = self.flow.context_pre(self._context(self._vec(query.p), self._vec(query.wi), self._vec(query.n)))
             xi = torch.stack([u2.x.torch(), u2.y.torch()], dim=1).to(self.device)
@@ -458,6 +738,8 @@ class NeuralImportanceSampling(TorchGuide):
         return self._to_mi_vec(wo), self._to_mi(torch.exp(lq))
 
     def pdf(self, query, wo, active):
+        if not self.host:
+            return self.jit_net().pdf(query, wo)
         with torch.inference_mode():
             pre = self.flow.context_pre(self._context(self._vec(query.p), self._vec(query.wi), self._vec(query.n)))
             return self._to_mi(torch.exp(self.log_pdf_torch(pre, self._vec(wo))))
@@ -524,6 +806,7 @@ class NeuralImportanceSampling(TorchGuide):
                                   pdf_bsdf=b["pdf_bsdf"][idx])):
                     self.stats["steps"] += 1
                     self.stats["samples"] += size
+            self.refresh_jit()   # the next pass renders with the new weights
         return UpdateResult(rejected=rejected, stats={"loss": self.last_loss, "steps": self.stats["steps"]})
 
     def _select(self, records):
@@ -564,7 +847,8 @@ class NeuralImportanceSampling(TorchGuide):
             training = sum(tensor_bytes(p.grad for p in m.parameters() if p.grad is not None) for m in nets)
             training += tensor_bytes(x for state in self.optimizer.state.values() for x in state.values()
                                      if hasattr(x, "element_size"))
-        return {"method_inference": sum(tensor_bytes(m.parameters()) for m in nets), "method_training": training,
+        jit = self.jit.nbytes if getattr(self, "jit", None) is not None else 0   # the in-kernel copy of the weights
+        return {"method_inference": sum(tensor_bytes(m.parameters()) for m in nets) + jit, "method_training": training,
                 "cache": 0}
 
     def time_ops(self, batch_sizes, repeats: int) -> list[dict]:

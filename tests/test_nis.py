@@ -1,6 +1,7 @@
 """NIS (methods/nis.py) beyond the registry contract: hand-valued couplings (PL, PQ) and their
 inverses, the one-blob encoding, the square map, the flow's normalisation and sample/pdf agreement,
-the loss estimators on a 1-D toy with exact answers, a toy fit, and the guide in the tracer."""
+the loss estimators on a 1-D toy with exact answers, a toy fit, the guide in the tracer, and its
+in-kernel (Dr.Jit) render path against the torch path."""
 from __future__ import annotations
 
 import math
@@ -373,10 +374,79 @@ def test_record_pdf_is_the_mixture_of_the_networks_that_sampled_it():
     assert np.quantile(rel, 0.999) < 1e-3 and rel.max() < 1e-2, (np.quantile(rel, 0.999), rel.max())
 
 
+# ---- the in-kernel (Dr.Jit) render path against the torch path ------------------------------------------
+def _unit(rng, n):
+    a = rng.normal(size=(n, 3))
+    return (a / np.linalg.norm(a, axis=1, keepdims=True)).astype(np.float32)
+
+
+@pytest.mark.parametrize("opts", [{}, {"coupling": "pl"}, {"conditioner": "unet", "selection": "learned"}],
+                         ids=["pq-mlp-fixed", "pl-mlp-fixed", "pq-unet-learned"])
+def test_in_kernel_vertex_matches_the_torch_path(opts):
+    """JitNIS (one-blob context, stacked first layers, MLP or U-Net conditioners, PQ/PL couplings
+    forward and inverse, the square map, learned α) against the torch path on random weights: with and
+    without ``pick``, light samples on 70 % of the lanes. The zero pattern is exact (the same lanes
+    get each answer); values agree to float round-off; the BSDF directions handed in are not touched."""
+    g = methods.create("nis", opts)
+    assert not g.host and g.compact_queries
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for module in g.modules():
+            for prm in module.parameters():
+                prm.normal_(0.0, 0.1)
+    g.refresh_jit()
+    h = methods.create("nis", {**opts, "inference": "torch"})
+    assert h.host
+    for a, b in zip(g.modules(), h.modules()):
+        b.load_state_dict(a.state_dict())
+    rng = np.random.default_rng(0)
+    n = 3000
+    V = lambda a: mi.Vector3f(np.ascontiguousarray(a.T))  # noqa: E731
+    q = Query(p=V(rng.random((n, 3)).astype(np.float32)), n=V(_unit(rng, n)), wi=V(_unit(rng, n)))
+    u2 = mi.Point2f(rng.random((2, n)).astype(np.float32))
+    wo_b, wo_n = V(_unit(rng, n)), V(_unit(rng, n) * (rng.random((n, 1)) < 0.7))
+    before = np.array(wo_b).copy()
+    for pick in (None, mi.Bool(rng.random(n) < 0.5)):
+        a, b = g.vertex(q, u2, wo_b, wo_n, True, pick), h.vertex(q, u2, wo_b, wo_n, True, pick)
+        for name in ("alpha", "pdf_wo", "pdf_bsdf", "pdf_nee"):
+            x, y = np.array(getattr(a, name)), np.array(getattr(b, name))
+            assert np.array_equal(x == 0, y == 0), name
+            assert np.allclose(x, y, rtol=2e-3 if "unet" in str(opts) else 2e-4, atol=0), (name, np.abs(x / y - 1).max())
+        assert np.abs(np.array(a.wo) - np.array(b.wo)).max() < 1e-3
+    assert np.array_equal(np.array(wo_b), before)
+    # the single-question entry points agree with the vertex
+    wo_s, pdf_s = g.sample(q, u2, True)
+    assert np.allclose(np.array(g.pdf(q, wo_s, True)), np.array(pdf_s), rtol=1e-3)
+    assert np.allclose(np.array(g.bsdf_fraction(q, True)), np.array(h.bsdf_fraction(q, True)), rtol=1e-5)
+
+
+def test_in_kernel_and_host_paths_render_the_same_image():
+    """Trained weights, same seed: the in-kernel pass equals the torch pass to float round-off, and the
+    in-kernel copy follows every update (it is rebuilt, never stale)."""
+    s, _ = scenes.load("cornell-box", 24, 24)
+    g = methods.create("nis", {"min_batch": 256})   # a 24x24 frame has fewer records than the default 1024
+    t = Tracer(s, TracerConfig(russian_roulette=False), g)
+    for i in range(3):
+        before, steps = g.jit_net(), g.stats["steps"]
+        g.update(t.render_pass(8, 40 + i, collect=True).records)
+        assert (g.jit_net() is not before) == (g.stats["steps"] > steps)   # rebuilt exactly when trained
+    assert g.stats["steps"] > 0
+    h = methods.create("nis", {"inference": "torch"})
+    t_host = Tracer(s, TracerConfig(russian_roulette=False), h)
+    h.flow.load_state_dict(g.flow.state_dict())
+    a = t.render_pass(16, 77).image.astype(np.float64)
+    b = t_host.render_pass(16, 77).image.astype(np.float64)
+    assert np.isfinite(a).all() and a.sum() > 0
+    rel = np.abs(a - b).max(axis=2) / np.maximum(b.max(axis=2), 1e-6)
+    assert np.percentile(rel, 99) < 1e-3, np.percentile(rel, [50, 99])
+    assert abs(a.sum() / b.sum() - 1) < 1e-4
+
+
 # ---- options --------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("key,value", [("coupling", "rqs"), ("conditioner", "transformer"), ("loss", "l2"),
                                        ("target", "albedo"), ("selection", "auto"), ("preset", "fast"),
-                                       ("bsdf_fraction", 1.0), ("lr", 0.0), ("lr", 0.011), ("layers", 1), ("alpha_min", 0.5)])
+                                       ("bsdf_fraction", 1.0), ("lr", 0.0), ("lr", 0.011), ("layers", 1), ("alpha_min", 0.5),
+                                       ("inference", "gpu")])
 def test_bad_options_fail_at_construction_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         methods.create("nis", {key: value})

@@ -1,7 +1,7 @@
 """Render-time evaluation of neural guides inside the tracer's Dr.Jit kernels: the Dr.Jit twins of
-the PyTorch blocks a guide *evaluates* (the dense grid, SH bands 0..3, OneBlob, the triangle wave,
-bias-free ReLU MLPs, the binned 1-D densities and DF's equal-area square), built from weights exported
-from the torch modules.
+the PyTorch blocks a guide *evaluates* (the dense grid, SH bands 0..3, OneBlob and NIS's Gaussian
+one-blob, the triangle wave, ReLU MLPs with or without biases, the binned 1-D densities and the
+equal-area square), built from weights exported from the torch modules.
 
 Why: a host (PyTorch) guide makes the tracer split every bounce into kernels, evaluate the wavefront,
 compact the lanes that need a query, cross to torch and scatter the answers back; on a CPU that
@@ -72,6 +72,62 @@ class JitMLP:
             if k < last:
                 h = dr.maximum(h, 0.0)
         return list(h)
+
+
+class JitLinears:
+    """Linear layers (weight, bias or None) packed into one Dr.Jit buffer; ``apply(k, h)`` is layer k
+    on the cooperative vector h (``torch.nn.functional.linear``)."""
+
+    def __init__(self, layers):
+        dr, mi = _mi()
+        import drjit.nn as nn
+        arrays, self.shapes, self.nbytes = [], [], 0
+        for w, b in layers:
+            w = np.ascontiguousarray(w.detach().float().cpu().numpy() if hasattr(w, "detach") else w, np.float32)
+            arrays.append(mi.TensorXf(w))
+            if b is not None:
+                b = np.ascontiguousarray(b.detach().float().cpu().numpy() if hasattr(b, "detach") else b, np.float32)
+                arrays.append(mi.TensorXf(b))
+            self.shapes.append((w.shape, b is not None))
+            self.nbytes += 4 * (w.size + (0 if b is None else b.size))
+        packed = nn.pack(*arrays, layout="inference")
+        views = list(packed) if isinstance(packed, tuple) else [packed]
+        self.views = []
+        for _, has_bias in self.shapes:
+            self.views.append((views.pop(0), views.pop(0) if has_bias else None))
+
+    def apply(self, k: int, h):
+        import drjit.nn as nn
+        A, b = self.views[k]
+        return nn.matvec(A, h, b) if b is not None else nn.matvec(A, h)
+
+    def in_dims(self, k: int) -> int:
+        return self.shapes[k][0][1]
+
+
+def coop(values: list):
+    """A list of per-lane floats as a cooperative vector."""
+    import drjit.nn as nn
+    return nn.CoopVec(*values)
+
+
+def relu(h):
+    dr, _ = _mi()
+    return dr.maximum(h, 0.0)
+
+
+def one_blob_gaussian(values: list, bins: int = 32) -> list:
+    """NIS's one-blob (``encodings.one_blob_gaussian``): per value s in [0, 1], bins j holding
+    exp(-d²/2), d = (s - (j + 1/2)/bins)·bins, exactly 0 where d² > 50; value-major."""
+    dr, _ = _mi()
+    out = []
+    for x in values:
+        x = dr.clip(x, 0.0, 1.0)
+        for j in range(bins):
+            d = (x - (j + 0.5) * (1.0 / bins)) * bins
+            d2 = d * d
+            out.append(dr.select(d2 > 50.0, 0.0, dr.exp(-0.5 * dr.minimum(d2, 50.0))))
+    return out
 
 
 def ones(like, n: int) -> list:
