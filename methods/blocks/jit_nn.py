@@ -130,6 +130,18 @@ def one_blob_gaussian(values: list, bins: int = 32) -> list:
     return out
 
 
+def output_buffers(width: int, floats: int = 3) -> tuple:
+    """(a Vector3f, ``floats`` Floats) of zeros, evaluated now, for a guide to scatter the answers of
+    its compacted batches into. Scattering into an unevaluated array, or into a copy that shares its
+    variables with another array, makes Dr.Jit copy or materialise the target first and evaluate
+    what is pending, so each output of a batch gets a kernel of its own that recomputes the whole
+    batch (measured: NIS's sampling pass ran three times per bounce, once per component of wo)."""
+    dr, mi = _mi()
+    out = (dr.zeros(mi.Vector3f, width), *(dr.zeros(mi.Float, width) for _ in range(floats)))
+    dr.make_opaque(*out)
+    return out
+
+
 def ones(like, n: int) -> list:
     dr, mi = _mi()
     one = dr.full(mi.Float, 1.0, dr.width(like))
