@@ -141,11 +141,19 @@ def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s,
     exp = _exp(tmp_path, BASE.replace("budget: {spp: 16}", f"budget: {{seconds: {budget}}}")
                .replace("spp_per_pass: 4", "spp_per_pass: 16"))
     spec = config.MethodSpec("slow", "guides:SlowGuide", {"seconds_per_query": query_s, "seconds_per_train_spp": train_s})
-    row, conv, image = runner.run_cell(exp, scene, ref, spec, seed=2)
-    log = json.loads(row["pass_log"])
-    one_spp = max([dt for t, s, dt in log if s == 1] or [0.0])
-    # the criterion of the planner tests above, plus 50 ms for a scheduler hiccup on a shared 2-core VM
-    assert abs(row["seconds"] - budget) <= max(0.02 * budget, one_spp) + 0.05, (row["seconds"], log)
+    # the criterion of the planner tests above, plus 50 ms for a scheduler hiccup on a shared 2-core VM.
+    # A wall-clock run can still be stretched past that by the machine (seen once in a full suite run:
+    # 3.46 s for 3 s, the cell passing alone), so a miss is retried once, on another seed; the
+    # planner's own logic is tested deterministically above, this test checks it against a real clock.
+    misses = []
+    for seed in (2, 3):
+        row, conv, image = runner.run_cell(exp, scene, ref, spec, seed=seed)
+        log = json.loads(row["pass_log"])
+        one_spp = max([dt for t, s, dt in log if s == 1] or [0.0])
+        if abs(row["seconds"] - budget) <= max(0.02 * budget, one_spp) + 0.05:
+            break
+        misses.append((row["seconds"], log))
+    assert len(misses) < 2, misses
     assert abs(row["training_share_time"] - 0.3) <= 0.05 + 0.05 / budget, (row["training_share_time"], log)
     assert row["budget_error"] == pytest.approx(row["seconds"] / budget - 1)
     assert sum(s for _, s, _ in log) == row["spp"] and row["training_passes"] == sum(t for t, _, _ in log)
