@@ -196,7 +196,9 @@ def _concat(chunks):
     offset = 0
     for c in chunks:
         w = dr.width(c)
-        dr.scatter(out, c, dr.arange(mi.UInt32, w) + offset)
+        # the offset is a kernel parameter, not a literal: a literal gives every record count its own
+        # kernel, compiled inside a timed pass (26 compiles per short PPG cell, 5-12 ms each)
+        dr.scatter(out, c, dr.arange(mi.UInt32, w) + dr.opaque(mi.UInt32, offset))
         offset += w
     return out
 
@@ -208,7 +210,7 @@ def merge_records(parts, first_lanes) -> Records:
     parts = [(p, f) for p, f in zip(parts, first_lanes) if p is not None]
     for rec, first in parts:
         if first and rec.size and rec.sample_index is not None:
-            rec.sample_index = rec.sample_index + first
+            rec.sample_index = rec.sample_index + dr.opaque(mi.UInt32, first)
     counts = {}
     for rec, _ in parts:
         for key, value in rec.counts.items():

@@ -211,7 +211,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     overrides = config_mod.method_overrides(spec, exp.method_defaults)
     timed_budget = exp.budget_kind == "seconds"
 
-    _warm_up(scene, tracer_cfg, spec.method, overrides, exp.spp_per_pass, timed_budget)
+    warm_up_once(scene, tracer_cfg, spec.method, overrides, exp.spp_per_pass, timed_budget)
 
     mseed, tracer = _new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(seed))
     guide = tracer.guide
@@ -476,11 +476,35 @@ def _malloc_trim() -> None:
         pass
 
 
+#: what this process has warmed up: the scene it was for, and (method, its overrides, tracer settings,
+#: pass sizes) there. Kernels are cached process-wide (and on disk) and torch sets itself up once,
+#: so a second cell of the same configuration, another seed, finds everything compiled; its warm-up
+#: would only repeat work (13-16 s of a neural cell on the 2-core CPU). Only the latest scene is
+#: kept, so no scene outlives its cells (cells run scene by scene).
+_WARMED = {"scene": None, "keys": set()}
+
+
+def warm_up_once(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> bool:
+    """:func:`_warm_up` unless this process already ran it for the same scene and configuration
+    (the seed is not part of it: kernels do not depend on it). True when it ran."""
+    if _WARMED["scene"] is not scene:
+        _WARMED["scene"], _WARMED["keys"] = scene, set()
+    key = (method, json.dumps(overrides, sort_keys=True, default=repr), repr(tracer_cfg), int(spp_pass),
+           bool(timed_budget))
+    if key in _WARMED["keys"]:
+        return False
+    _warm_up(scene, tracer_cfg, method, overrides, spp_pass, timed_budget)
+    _WARMED["keys"].add(key)
+    return True
+
+
 def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> None:
     """Compile every kernel of the run, identically for every method, on an instance that is thrown
-    away: training passes, the freeze, render passes. A time budget shrinks passes down to 1 spp;
-    below 4 spp the film block is not coalesced, which is another kernel, so that size is compiled too."""
-    sizes = [spp_pass] + ([1] if timed_budget and spp_pass >= 4 else [])
+    away: training passes, the freeze, render passes. A time budget plans passes of every size in
+    ``TimeBudget.sizes`` (1, 2, 4, ... spp), and kernels differ by pass size (below 4 spp the film
+    block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp one did not),
+    so every one of those sizes is warmed up, largest first."""
+    sizes = sorted(TimeBudget(1.0, 0.5, True, spp_pass).sizes, reverse=True) if timed_budget else [spp_pass]
     _, warm = _new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
     if warm.guide.needs_training:
         for i, size in enumerate(sizes):

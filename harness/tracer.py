@@ -39,7 +39,7 @@ import numpy as np
 from harness import backend
 from harness.lane_rng import LaneRNG
 from harness.records import RecordBuilder, bsdf_roughness, merge_records
-from methods.base import ConfigError, GuideVertex, Query, Records, make_config
+from methods.base import ConfigError, GuideVertex, Query, Records, compress_lanes, make_config
 
 mi = backend.init()
 import drjit as dr  # noqa: E402  (after the variant is set)
@@ -310,7 +310,7 @@ class Tracer:
         pixel-major (:func:`camera_rays`), so a lane's pixel is (first_lane + lane) // spp. Ignores the
         reconstruction filter: the variance of a pixel's own samples, as PPG's inverse-variance
         weights assume."""
-        pixel = ((dr.arange(mi.UInt32, dr.width(x)) + first_lane) // spp) * 6
+        pixel = ((dr.arange(mi.UInt32, dr.width(x)) + dr.opaque(mi.UInt32, first_lane)) // spp) * 6
         for c in range(3):
             dr.scatter_reduce(dr.ReduceOp.Add, sums, x[c], pixel + c)
             dr.scatter_reduce(dr.ReduceOp.Add, sums, x[c] * x[c], pixel + 3 + c)
@@ -618,7 +618,7 @@ class Tracer:
     def _host_guide_call(self, query, u2, wo_bsdf, wo_em, guided, pick=None) -> GuideVertex:
         """Compact the lanes that need a query, call the host guide, scatter its answers back."""
         n = dr.width(guided)
-        idx = dr.compress(guided)
+        idx = compress_lanes(guided)
         m = dr.width(idx)
         out = GuideVertex(alpha=dr.full(mi.Float, 1.0, n), wo=dr.zeros(mi.Vector3f, n),
                           pdf_wo=dr.zeros(mi.Float, n), pdf_bsdf=dr.zeros(mi.Float, n),

@@ -205,8 +205,7 @@ class Records:
         for name in (RECORD_FIELDS if names is None else names):
             value = self.get(name)
             if value is not None:
-                a = np.array(value)
-                out[name] = a.T if a.ndim == 2 else a
+                out[name] = host_columns(value)
         return out
 
 
@@ -236,6 +235,41 @@ class GuideConfig:
             value = float(getattr(self, key))
             if not 0.0 < value <= top:
                 raise ConfigError(f"{key} must be in (0, {top:g}], got {getattr(self, key)}")
+
+
+def compress_lanes(mask):
+    """``dr.compress(mask)``, but never one lane: a single index is repeated (two identical lanes,
+    whose identical answers scatter back to the same place). Dr.Jit compiles a width-1 array as a
+    scalar, a different kernel: a pass whose last bounce had one live lane compiled the whole guide
+    again inside its budget (seen with NIS's flow and DF's networks)."""
+    import drjit as dr
+    idx = dr.compress(mask)
+    if dr.width(idx) == 1:
+        idx = dr.gather(type(idx), idx, dr.zeros(type(idx), 2))
+        dr.make_opaque(idx)     # evaluated: a gather at a literal index would be folded into a constant
+    return idx
+
+
+def host_columns(value):
+    """A Dr.Jit array as NumPy, (N,) or (N, C) for C components, copied one flat component at a time.
+    Converting a nested array (Vector3f, Color3f) whole runs a kernel that holds its width as a
+    literal, so every new record count compiled a kernel of its own inside a timed pass."""
+    import drjit as dr
+    import numpy as np
+    if dr.depth_v(value) > 1:
+        dr.eval(value)                # one kernel for every component, then plain copies
+        return np.stack([np.asarray(value[i]) for i in range(len(value))], axis=1)
+    return np.asarray(value)
+
+
+def torch_columns(value):
+    """:func:`host_columns` as a torch tensor on the CPU (DLPack per component, no element loop)."""
+    import drjit as dr
+    import torch
+    if dr.depth_v(value) > 1:
+        dr.eval(value)
+        return torch.stack([value[i].torch() for i in range(len(value))], dim=1)
+    return value.torch()
 
 
 def make_config(config_cls, overrides: dict | None = None):

@@ -68,7 +68,7 @@ import numpy as np
 
 from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch
 from methods.blocks.batches import batch_plan, nrc_batch_plan
-from methods.base import NEXT_VERTEX_FIELDS, ConfigError, GuideConfig, GuideVertex, UpdateResult
+from methods.base import NEXT_VERTEX_FIELDS, ConfigError, GuideConfig, GuideVertex, UpdateResult, compress_lanes
 from methods.blocks.torch_guide import TorchGuide, tensor_bytes, training_bytes
 
 INTERPOLATIONS = ("linear", "nearest")
@@ -258,7 +258,7 @@ class JitDF:
         import drjit as dr
         import mitsuba as mi
         out = dr.zeros(mi.Float, dr.width(lanes))
-        idx = dr.compress(lanes)
+        idx = compress_lanes(lanes)
         if dr.width(idx) == 0:
             return out
         dr.scatter(out, self.pdf(query.take(idx), dr.gather(mi.Vector3f, wo, idx)), idx)

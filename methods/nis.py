@@ -55,7 +55,7 @@ from typing import ClassVar
 import torch
 import torch.nn as nn
 
-from methods.base import ConfigError, GuideConfig, GuideVertex, UpdateResult
+from methods.base import ConfigError, GuideConfig, GuideVertex, UpdateResult, compress_lanes
 from methods.blocks.batches import batch_plan
 from methods.blocks.jit_nn import output_buffers
 from methods.blocks.encodings import one_blob_gaussian
@@ -513,13 +513,13 @@ class JitNIS:
         m = dr.width(u2)
         wo, pdf_wo, pdf_b, pdf_n = output_buffers(m)
         everything = pick is None
-        sampling = dr.arange(mi.UInt32, m) if everything else dr.compress(pick)
+        sampling = dr.arange(mi.UInt32, m) if everything else compress_lanes(pick)
         if dr.width(sampling):
             wo_g, q_g = self.sample(query.take(sampling), dr.gather(mi.Point2f, u2, sampling))
             dr.scatter(wo, wo_g, sampling)
             dr.scatter(pdf_wo, q_g, sampling)
-        for target, rows, d in ((pdf_b, dr.arange(mi.UInt32, m) if everything else dr.compress(~pick), wo_bsdf),
-                                (pdf_n, dr.compress(dr.squared_norm(wo_nee) > 0.5), wo_nee)):
+        for target, rows, d in ((pdf_b, dr.arange(mi.UInt32, m) if everything else compress_lanes(~pick), wo_bsdf),
+                                (pdf_n, compress_lanes(dr.squared_norm(wo_nee) > 0.5), wo_nee)):
             if dr.width(rows):
                 dr.scatter(target, self.pdf(query.take(rows), dr.gather(mi.Vector3f, d, rows)), rows)
         return self.bsdf_fraction(query), wo if everything else dr.select(pick, wo, wo_bsdf), pdf_wo, pdf_b, pdf_n

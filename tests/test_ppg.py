@@ -148,6 +148,44 @@ def test_bad_records_are_rejected_counted_and_never_reach_the_tree():
     assert guide.stats["splatted"] == 4
 
 
+@pytest.mark.parametrize("distribution", ["radiance", "simple", "full"])
+def test_record_values_on_the_device_equal_the_float64_formulas(distribution):
+    """The per-record validity, value = target/p and selection product PPG computes in Dr.Jit
+    against the formulas in NumPy float64: invalid records (non-finite or negative L·β or f·cos,
+    p <= 0) exactly, the values to float64 round-off, with a pixel estimate and MIS compensation."""
+    rng = np.random.default_rng(3)
+    n, spp = 4000, 4
+    Li, beta, fcos = (rng.exponential(size=(n, 3)) for _ in range(3))
+    beta[rng.random(n) < 0.1] *= 1e-6                       # below the β·p firefly test
+    Li[rng.random(n) < 0.02, 0] = np.nan
+    fcos[rng.random(n) < 0.02, 1] = -0.5
+    pdf = rng.exponential(size=n)
+    pdf[rng.random(n) < 0.02] = 0.0
+    pdf_guide = np.where(rng.random(n) < 0.2, 0.0, rng.exponential(size=n))
+    index = rng.integers(0, 64 * spp, n)
+    guide = ppg.PPG(distribution=distribution)
+    guide.built = True
+    guide._estimate = rng.exponential(size=(64, 3)) + 0.01
+    r = records(n, Li, pdf, beta=beta, bsdf_cos=fcos, pdf_guide=pdf_guide, sample_index=index.astype(np.uint32), spp=spp)
+    got = guide._record_values(r, with_product=True)
+    # the formulas, on what the device sees (float32 inputs)
+    Li, beta, fcos, pdf, pdf_guide = (np.asarray(a, np.float32).astype(np.float64) for a in (Li, beta, fcos, pdf, pdf_guide))
+    acc = Li * beta
+    valid = (np.all(np.isfinite(acc) & (acc >= 0), axis=1) & np.all(np.isfinite(fcos) & (fcos >= 0), axis=1)
+             & np.isfinite(pdf) & (pdf > 0))
+    p = np.where(valid, pdf, 1.0)
+    radiance = np.where((beta * p[:, None] > ppg.FIREFLY_BETA_PDF) & valid[:, None], Li, 0.0)
+    relative = np.mean(np.where(valid[:, None], acc, 0) * p[:, None] / guide._estimate[index // spp], axis=1)
+    m = np.where(pdf_guide > 0, pdf_guide / p, 1.0)
+    target = {"radiance": radiance.mean(axis=1),
+              "simple": (np.mean(np.where(valid[:, None], fcos, 0) * radiance, axis=1) * m) ** 2,
+              "full": (relative * m) ** 2}[distribution]
+    assert np.array_equal(np.array(got["valid"]), valid) and 0 < valid.sum() < n
+    assert np.allclose(np.array(got["value"]), np.where(valid, target / p, 0.0), rtol=1e-12, atol=0)
+    product = np.mean(radiance * np.where(valid[:, None], fcos, 0), axis=1) if distribution == "radiance" else relative
+    assert np.allclose(np.array(got["product"]), product, rtol=1e-12, atol=0)
+
+
 def test_enormous_radiance_is_kept_and_the_beta_p_test_drops_fireflies():
     """L_c = acc_c/β_c only where β_c·p > 1e-4; enormous finite values are splatted as they are."""
     s, _ = scenes.load("cornell-box", 8, 8)

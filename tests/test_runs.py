@@ -163,6 +163,106 @@ def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s,
     assert len(exp.checkpoints_seconds) == 10 and len(conv) >= 6
 
 
+def _kernels(fn):
+    """(fn(), the kernels Dr.Jit launched while it ran: {normalised code: history entry}, and how
+    many of them hit neither the in-memory nor the on-disk cache). The code is normalised by its
+    name and by load alignments: Dr.Jit specialises a kernel on whether its inputs' buffers are
+    aligned (a few variants of one kernel, cached on disk after their first sight), which depends on
+    where NumPy or the allocator put them, not on the program."""
+    import re
+    import drjit as dr
+    dr.kernel_history()                      # drop what was recorded before
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        out = fn()
+    finally:
+        history = dr.kernel_history()
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    launches = [h for h in history if h.get("type") == dr.KernelType.JIT]
+    code = {re.sub(r"align \d+", "align _", re.sub(r"@drjit_[0-9a-f]+", "@drjit_", h["ir"].getvalue())): h
+            for h in launches}
+    return out, code, sum(1 for h in launches if not (h.get("cache_hit") or h.get("cache_disk")))
+
+
+def _compiled_kernels(fn):
+    out, _, compiled = _kernels(fn)
+    return out, compiled
+
+
+def test_a_second_seed_reuses_the_warm_up_and_no_timed_cell_needs_a_new_kernel(tmp_path, box, monkeypatch):
+    """The warm-up runs once per (scene, method, config) in a process and compiles every kernel the
+    timed cells run: two cells of other seeds, under a time budget (passes of 1, 2 and 4 spp, training
+    and rendering), launch no kernel the warm-up did not. (Before every pass size was warmed up, a
+    2-spp training pass compiled two wavefront kernels inside the budget; before record offsets and
+    host copies took widths as parameters, every pass compiled kernels for its record count.)"""
+    scene, ref = box
+    exp = _exp(tmp_path, BASE.replace("budget: {spp: 16}", "budget: {seconds: 1.5}"))
+    spec = config.MethodSpec("ppg", "ppg", {})
+    ran = []
+    real = runner._warm_up
+    monkeypatch.setattr(runner, "_warm_up", lambda *a, **k: (ran.append(1), real(*a, **k))[1])
+    runner._WARMED["scene"] = None
+    _, warm, _ = _kernels(lambda: runner.warm_up_once(scene, *_cell_warm_up_args(exp, spec)))
+    for seed in (1, 2):
+        (row, _, image), cell, _ = _kernels(lambda: runner.run_cell(exp, scene, ref, spec, seed=seed))
+        new = [(h["size"], h["operation_count"]) for k, h in cell.items() if k not in warm]
+        assert not new, (seed, new, row["pass_log"])
+        assert row["status"] == "ok" and np.all(np.isfinite(image))
+    assert len(ran) == 1
+    other = config.MethodSpec("ppg-nearest", "ppg", {"spatial_filter": "nearest"})   # another config warms up
+    runner.run_cell(exp, scene, ref, other, seed=1)
+    assert len(ran) == 2
+
+
+def test_host_copies_and_record_merges_compile_no_kernel_per_width(box):
+    """Copies of nested Dr.Jit arrays to NumPy/torch and the concatenation of record chunks take the
+    width as a kernel parameter: after one width, another width compiles nothing. (A nested array
+    converted whole, or an offset written as a literal, compiled a kernel per record count: 21-34
+    per second-seed cell of PPG, DF-L, NIS in the test above's setting.)"""
+    import drjit as dr
+    import mitsuba as mi
+    import torch
+    from harness.records import _concat
+    from methods.base import host_columns, torch_columns
+
+    def convert(n, seed):
+        # inputs made in Dr.Jit from the lane index, every constant opaque (arrays copied from NumPy may
+        # be unaligned, and Dr.Jit specialises a kernel on its inputs' alignment: a few variants)
+        x = mi.Float(dr.arange(mi.UInt32, n)) * dr.opaque(mi.Float, 1e-3) + dr.opaque(mi.Float, seed)
+        v = mi.Vector3f(x, x * x, dr.sqrt(x))         # unevaluated, as a record field may be
+        a, t = host_columns(v), torch_columns(v)
+        c = _concat([x, mi.Float(dr.arange(mi.UInt32, n + 1)) * dr.opaque(mi.Float, seed)])
+        return a, t, np.asarray(c), v
+
+    # widths never seen before (so Dr.Jit's disk cache cannot hide a kernel compiled per width)
+    n = int(np.random.default_rng().integers(10_000, 1_000_000))
+    convert(n, 0.5)
+    (a, t, c, v), compiled = _compiled_kernels(lambda: convert(n + 17, 1.5))
+    assert compiled == 0
+    ref = np.stack([np.asarray(v.x), np.asarray(v.y), np.asarray(v.z)], axis=1)
+    assert a.shape == (n + 17, 3) and np.array_equal(a, ref) and torch.equal(t, torch.as_tensor(ref))
+    assert c.shape == (2 * (n + 17) + 1,)
+
+
+def test_a_cell_does_not_depend_on_whether_its_warm_up_ran(tmp_path, box):
+    """Skipping the warm-up changes no number of the cell: the same seed gives the same image."""
+    scene, ref = box
+    exp = _exp(tmp_path, BASE)
+    spec = config.MethodSpec("ppg", "ppg", {})
+    runner._WARMED["scene"] = None
+    assert runner.warm_up_once(scene, *_cell_warm_up_args(exp, spec))
+    _, _, first = runner.run_cell(exp, scene, ref, spec, seed=4)      # warm-up already done: skipped
+    runner._WARMED["scene"] = None
+    _, _, second = runner.run_cell(exp, scene, ref, spec, seed=4)     # warm-up run again first
+    assert np.allclose(first, second, rtol=1e-5, atol=1e-7)
+
+
+def _cell_warm_up_args(exp, spec):
+    from harness.tracer import TracerConfig
+    return (TracerConfig.from_dict(exp.tracer), spec.method, config.method_overrides(spec, exp.method_defaults),
+            exp.spp_per_pass, exp.budget_kind == "seconds")
+
+
 # ---- 3. lost samples are counted -------------------------------------------------------------------------
 def test_nan_injecting_guide_loses_a_known_share_of_samples(tmp_path, box):
     scene, ref = box

@@ -67,8 +67,8 @@ class RecordTensors(Mapping):
         value = self._records.get(name)
         if value is None:
             return None
-        x = value.torch().to(self._device)
-        return x.T if x.ndim == 2 else x
+        from methods.base import torch_columns
+        return torch_columns(value).to(self._device)
 
     def __getitem__(self, name):
         if name not in self._names:

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from methods.base import NEE_SAMPLE_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, Records, UpdateResult
+from methods.base import (NEE_SAMPLE_FIELDS, ConfigError, Guide, GuideConfig, GuideVertex, Records, UpdateResult,
+                          host_columns)
 from methods.blocks.sphere import dir_to_square_zup, square_to_dir_zup
 from methods.ppg.dtree import MAX_DEPTH, DTreeForest, device_pdf, device_sample, device_sample_or_pdf, take_trees
 from methods.ppg.images import combination_weights, pixel_estimate
@@ -207,69 +208,94 @@ class PPG(Guide):
         import drjit as dr
         import mitsuba as mi
         c = self.config
-        # float32 host copies of what the host reads (not wo: the square points come from the
-        # device), float64 only where summed below
-        host = {"pdf", "beta", "bsdf_cos", "Li", "sample_index", "pdf_bsdf", "pdf_guide"}
-        r = records.numpy(host | ({"p"} if c.spatial_filter == "box" else set()))
-        pdf, beta, fcos, li = (r[k].astype(np.float64) for k in ("pdf", "beta", "bsdf_cos", "Li"))
-        acc = li * beta                          # radiance accumulated after the record
-        # /reject p <= 0 and non-finite or negative acc or f·cos (not even W counts)
-        valid = (np.all(np.isfinite(acc) & (acc >= 0), axis=1) & np.all(np.isfinite(fcos) & (fcos >= 0), axis=1)
-                 & np.isfinite(pdf) & (pdf > 0))
-        pdf = np.where(valid, pdf, 1.0)
-        acc, fcos = np.where(valid[:, None], acc, 0.0), np.where(valid[:, None], fcos, 0.0)
-        # anti-firefly: L_c = acc_c/β_c only where β_c·p > 1e-4 (a negligible prefix·BSDF)
-        radiance = np.where((beta * pdf[:, None] > FIREFLY_BETA_PDF) & valid[:, None], li, 0.0)
-        relative = None
-        if c.distribution != "radiance":
-            estimate = 0.5 if self._estimate is None else self._estimate[r["sample_index"] // (records.spp or 1)]
-            relative = np.mean(acc * pdf[:, None] / estimate, axis=1)   # this vertex's share of its pixel
-        target = self._target(r, radiance, fcos, relative, pdf)
-        with np.errstate(over="ignore", invalid="ignore"):
-            value = np.where(valid, target / pdf, 0.0)
-        weight = valid.astype(np.float64) * weight_scale
-        # the square points on the device: the float64 host map cost more than the whole splat
-        uv = np.array(dir_to_square_zup(mi, dr, records.wo)).T
+        learn_selection = c.selection == "learned" and self.built and train_selection
+        v = self._record_values(records, learn_selection)
+        # to the host: the valid records' tree inputs only (the sums themselves are float64 bincounts)
+        keep = dr.compress(v["valid"])
+        n_valid = dr.width(keep)
+        self.stats["records"] += int(records.size)
+        self.stats["rejected"] += int(records.size) - n_valid
+        if n_valid == 0:
+            return
+        take = lambda x: dr.gather(type(x), x, keep)  # noqa: E731
         st = self._device[0]
+        value = np.asarray(take(v["value"]), np.float64)
+        weight = np.full(n_valid, float(weight_scale))
+        # the square points on the device: the float64 host map cost more than the whole splat
+        uv = host_columns(dir_to_square_zup(mi, dr, take(records.wo)))
         own = None
         if c.spatial_filter == "box":
-            keep = np.nonzero(valid)[0]
-            x = r["p"][keep].astype(np.float64)
+            x = host_columns(take(records.p)).astype(np.float64)
             _, _, size = self.stree.lookup(x)
             rec, tree, share = self.stree.box_overlaps(x, size)
-            self.building.splat(tree, uv[keep][rec], value[keep][rec], share * weight_scale, c.directional_filter)
+            self.building.splat(tree, uv[rec], value[rec], share * weight_scale, c.directional_filter)
         else:
-            x = records.p
+            x = take(records.p)
             if c.spatial_filter == "stochastic":  # jitter within the record's own leaf box
                 own, size = device_stree_lookup(mi, dr, st, x, True, with_size=True)
-                xi = mi.Vector3f(self._rng.random((3, records.size)).astype(np.float32))
+                # one triple per record, valid or not: a record's jitter does not depend on the others
+                # gathered on the device: the kernel then depends neither on the record count nor on
+                # where NumPy's buffer happens to be aligned (Dr.Jit specialises contiguous loads)
+                xi = mi.Float(self._rng.random(3 * records.size).astype(np.float32))
+                xi = mi.Vector3f(*(dr.gather(mi.Float, xi, keep + dr.opaque(mi.UInt32, k * records.size))
+                                   for k in range(3)))
                 x = mi.Point3f(x + size * (xi - 0.5))
             tree = np.array(device_stree_lookup(mi, dr, st, x, True)).astype(np.int64)
             own = tree if c.spatial_filter == "nearest" else own
             self.building.splat(tree, uv, value, weight, c.directional_filter)
-        self.stats["records"] += int(records.size)
-        self.stats["splatted"] += int(np.sum(valid & np.isfinite(value) & (value > 0)))
-        self.stats["rejected"] += int(np.sum(~valid))
-        if c.selection == "learned" and self.built and train_selection:
+        self.stats["splatted"] += int(np.sum(np.isfinite(value) & (value > 0)))
+        if learn_selection:
             if own is None:
-                own = device_stree_lookup(mi, dr, st, records.p, True)
-            product = np.mean(radiance * fcos, axis=1) if relative is None else relative
-            ok = valid & np.isfinite(product) & (product > 0)
+                own = device_stree_lookup(mi, dr, st, take(records.p), True)
+            product = np.asarray(take(v["product"]), np.float64)
+            host = {k: np.asarray(take(getattr(records, k)), np.float64) for k in ("pdf_bsdf", "pdf_guide", "pdf")}
+            ok = np.isfinite(product) & (product > 0)
             self.stats["selection_steps"] += self.selection.train(
-                np.array(own).astype(np.int64)[ok], product[ok], r["pdf_bsdf"][ok].astype(np.float64),
-                r["pdf_guide"][ok].astype(np.float64), pdf[ok], weight[ok])
+                np.array(own).astype(np.int64)[ok], product[ok], host["pdf_bsdf"][ok], host["pdf_guide"][ok],
+                host["pdf"][ok], weight[ok])
 
-    def _target(self, r, radiance, fcos, relative, pdf):
-        """The value whose integral the tree learns, before the division by p."""
-        if self.config.distribution == "radiance":
-            return radiance.mean(axis=1)
-        # MIS compensation m = p_g/p, skipped before the first build and in guide holes
-        m = np.where(self.built & (r["pdf_guide"] > 0), r["pdf_guide"] / pdf, 1.0)
-        if not self.config.mis_compensation:
-            m = 1.0
-        if self.config.distribution == "simple":
-            return (np.mean(fcos * radiance, axis=1) * m) ** 2
-        return (relative * m) ** 2
+    def _record_values(self, records, with_product: bool) -> dict:
+        """Per record, computed where the records are (Dr.Jit, in float64: the squared targets of
+        vapg overflow float32 for values above ~1e19, which are finite and kept): ``valid`` (p > 0
+        and finite, accumulated radiance L·β and f·cos finite and >= 0; an invalid record counts
+        nowhere, not even in W), ``value`` = target/p (0 where invalid) and, for the learned selection,
+        ``product`` (the selection's target). Only the valid records' values then go to the host."""
+        import drjit as dr
+        import mitsuba as mi
+        c = self.config
+        F64, C64 = dr.float64_array_t(mi.Float), dr.float64_array_t(mi.Color3f)
+        pdf, beta, fcos, li = F64(records.pdf), C64(records.beta), C64(records.bsdf_cos), C64(records.Li)
+        acc = li * beta                                  # radiance accumulated after the record
+        valid = (dr.all(dr.isfinite(acc) & (acc >= 0)) & dr.all(dr.isfinite(fcos) & (fcos >= 0))
+                 & dr.isfinite(pdf) & (pdf > 0))
+        pdf = dr.select(valid, pdf, 1.0)
+        acc, fcos = dr.select(valid, acc, 0.0), dr.select(valid, fcos, 0.0)
+        # anti-firefly: L_c = acc_c/β_c only where β_c·p > 1e-4 (a negligible prefix·BSDF)
+        radiance = dr.select((beta * pdf > FIREFLY_BETA_PDF) & valid, li, 0.0)
+        mean = lambda col: (col[0] + col[1] + col[2]) * (1.0 / 3.0)  # noqa: E731
+        relative = None
+        if c.distribution != "radiance":
+            if self._estimate is None:
+                estimate = C64(0.5)
+            else:
+                pixel = records.sample_index // max(int(records.spp or 1), 1)
+                estimate = dr.gather(C64, C64(np.ascontiguousarray(self._estimate.T, np.float64)), pixel)
+            relative = mean(acc * pdf / estimate)        # this vertex's share of its pixel
+        if c.distribution == "radiance":
+            target = mean(radiance)
+        else:
+            # MIS compensation m = p_g/p, skipped before the first build and in guide holes
+            m = F64(1.0)
+            if c.mis_compensation and self.built:
+                pdf_guide = F64(records.pdf_guide)
+                m = dr.select(pdf_guide > 0, pdf_guide / pdf, 1.0)
+            base = mean(fcos * radiance) if c.distribution == "simple" else relative
+            target = dr.square(base * m)
+        out = {"valid": valid, "value": dr.select(valid, target / pdf, 0.0)}
+        if with_product:
+            out["product"] = mean(radiance * fcos) if relative is None else relative
+        dr.eval(out)
+        return out
 
     def end_training(self) -> dict:
         if self.passes_in_iteration and self.passes_in_iteration >= self.passes_last_built:
