@@ -159,8 +159,12 @@ def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s,
     assert sum(s for _, s, _ in log) == row["spp"] and row["training_passes"] == sum(t for t, _, _ in log)
     assert log[0][:2] == [1, 1]  # the training phase starts with a 1-spp probe
     assert np.all(np.isfinite(image))
-    # default snapshots: about 10 log-spaced times, enough for a curve against seconds
-    assert len(exp.checkpoints_seconds) == 10 and len(conv) >= 6
+    # default snapshots: 10 log-spaced times; a checkpoint is taken at the end of the pass that
+    # crosses it, so a pass that crosses several (the first one often does) gives one row for them
+    # all: how many rows depends on pass times, every checkpoint within the run has its row
+    times = [r["seconds"] for r in conv]
+    assert len(exp.checkpoints_seconds) == 10 and len(conv) >= 4 and times == sorted(times)
+    assert all(any(c <= t for t in times) for c in exp.checkpoints_seconds if c <= row["seconds"])
 
 
 def _kernels(fn):
