@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--json", action="store_true")
     bd = bsub.add_parser("neural", aliases=["df"], help="a neural guide's cost tables: per-op ms (Table 2), "
                          "run-time split (3), memory (4), guiding-only cost vs PT")
-    bd.add_argument("method", nargs="?", default="df-l", help="df-l, df-n, df-l-nc, npm")
+    bd.add_argument("method", nargs="?", default="df-l", help="df-l, df-n, df-l-nc, npm, nis")
     bd.add_argument("--compare", nargs="*", default=[], metavar="METHOD",
                     help="other methods whose guiding-only passes are timed in the same rounds (e.g. df-l, or "
                          "df-l:inference=torch for a method with options)")
