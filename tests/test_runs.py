@@ -209,7 +209,10 @@ def test_a_second_seed_reuses_the_warm_up_and_no_timed_cell_needs_a_new_kernel(t
     _, warm, _ = _kernels(lambda: runner.warm_up_once(scene, *_cell_warm_up_args(exp, spec)))
     for seed in (1, 2):
         (row, _, image), cell, _ = _kernels(lambda: runner.run_cell(exp, scene, ref, spec, seed=seed))
-        new = [(h["size"], h["operation_count"]) for k, h in cell.items() if k not in warm]
+        # size <= 2 is left out: Dr.Jit compiles a one-element array as a scalar, and a bounce whose
+        # pass kept exactly one record gathers it in such a kernel (guide batches are padded to two
+        # lanes; a record cannot be duplicated), which may happen in any pass
+        new = [(h["size"], h["operation_count"]) for k, h in cell.items() if k not in warm and h["size"] > 2]
         assert not new, (seed, new, row["pass_log"])
         assert row["status"] == "ok" and np.all(np.isfinite(image))
     assert len(ran) == 1
