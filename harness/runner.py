@@ -127,6 +127,12 @@ def seed_global_generators(seed: int) -> None:
         sys.modules["torch"].manual_seed(seed)
 
 
+def pass_sizes(spp_per_pass: int) -> list[int]:
+    """The pass sizes a time budget plans with: powers of two up to ``spp_per_pass``, and that size."""
+    sizes = [s for s in (2 ** k for k in range(int(spp_per_pass).bit_length())) if s <= spp_per_pass]
+    return sizes if sizes[-1] == spp_per_pass else sizes + [int(spp_per_pass)]
+
+
 class TimeBudget:
     """Plans the passes of a time budget so that a cell ends on its budget, not up to a pass past it.
 
@@ -145,9 +151,7 @@ class TimeBudget:
     def __init__(self, seconds: float, training_fraction: float, trains: bool, spp_per_pass: int):
         self.seconds = float(seconds)
         self.training_seconds = float(training_fraction) * self.seconds if trains else 0.0
-        self.sizes = [s for s in (2 ** k for k in range(int(spp_per_pass).bit_length())) if s <= spp_per_pass]
-        if self.sizes[-1] != spp_per_pass:
-            self.sizes.append(int(spp_per_pass))
+        self.sizes = pass_sizes(spp_per_pass)
         self.costs = {True: [], False: []}  # training? -> [(spp, seconds)]
 
     def predict(self, training: bool, spp: int) -> float | None:
@@ -501,10 +505,10 @@ def warm_up_once(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budg
 def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> None:
     """Compile every kernel of the run, identically for every method, on an instance that is thrown
     away: training passes, the freeze, render passes. A time budget plans passes of every size in
-    ``TimeBudget.sizes`` (1, 2, 4, ... spp), and kernels differ by pass size (below 4 spp the film
+    :func:`pass_sizes` (1, 2, 4, ... spp), and kernels differ by pass size (below 4 spp the film
     block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp one did not),
     so every one of those sizes is warmed up, largest first."""
-    sizes = sorted(TimeBudget(1.0, 0.5, True, spp_pass).sizes, reverse=True) if timed_budget else [spp_pass]
+    sizes = pass_sizes(spp_pass)[::-1] if timed_budget else [spp_pass]
     _, warm = _new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
     if warm.guide.needs_training:
         for i, size in enumerate(sizes):

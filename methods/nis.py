@@ -57,7 +57,6 @@ import torch.nn as nn
 
 from methods.base import ConfigError, GuideConfig, GuideVertex, UpdateResult, compress_lanes
 from methods.blocks.batches import batch_plan
-from methods.blocks.jit_nn import output_buffers
 from methods.blocks.encodings import one_blob_gaussian
 from methods.blocks.sphere import dir_to_square_theta_torch, square_to_dir_theta_torch
 from methods.blocks.torch_guide import TorchGuide, milliseconds_per_call, tensor_bytes
@@ -285,13 +284,18 @@ def square_to_dir(u):
 
 
 # ==== the flow inside the tracer's Dr.Jit kernels ========================================================
-def _jit_pick(values: list, mask_of_k, n: int):
-    """Per lane, values[b] for the largest b in 0..n-1 with mask_of_k(b) true (mask_of_k(0) is taken as
-    true): over monotone knots this is searchsorted's bin, found by one select chain."""
+def _bin_masks(knots: list, x, bins: int) -> list:
+    """knots[k] <= x for k = 1..K-1, per lane: which bin x falls in, as ``_jit_pick`` reads it."""
+    return [knots[k] <= x for k in range(1, bins)]
+
+
+def _jit_pick(values: list, masks: list):
+    """Per lane, values[b] with b the largest k such that masks[k - 1] holds (0 if none): over
+    monotone knots, searchsorted's bin (clamped to K - 1), found by one select chain."""
     import drjit as dr
     out = values[0]
-    for k in range(1, n):
-        out = dr.select(mask_of_k(k), values[k], out)
+    for k, mask in enumerate(masks, start=1):
+        out = dr.select(mask, values[k], out)
     return out
 
 
@@ -323,7 +327,6 @@ class JitNIS:
         k = self.blob_bins
         # every conditioner's first layer on the context columns stacked into one matrix: one product
         # per lane gives each layer's share of it (``CouplingFlow.context_pre``)
-        import torch
         self.widths = [net.first.out_features for net in flow.nets]
         self.context_first = jit_nn.JitLinears([(torch.cat([net.first.weight[:, k:] for net in flow.nets]),
                                                  torch.cat([net.first.bias for net in flow.nets]))])
@@ -432,13 +435,13 @@ class JitNIS:
             b = dr.clip(dr.floor(x * K), 0, K - 1)
             t = x * K - b
             bi = mi.Int32(b)
-            Q_b = _jit_pick(Q, lambda k: bi >= k, K)
-            S_b, S_n = _jit_pick(S, lambda k: bi >= k, K), _jit_pick(S[1:], lambda k: bi >= k, K)
+            at = [bi >= k for k in range(1, K)]
+            Q_b, S_b, S_n = _jit_pick(Q, at), _jit_pick(S, at), _jit_pick(S[1:], at)
             return dr.select(t >= 1.0, S_n, S_b + t * Q_b), math.log(K) + dr.log(Q_b)
         W, V, X, S = knots
-        at = lambda k: X[k] <= x  # noqa: E731
-        W_b, V_b, V_n = _jit_pick(W, at, K), _jit_pick(V, at, K), _jit_pick(V[1:], at, K)
-        X_b, S_b, S_n = _jit_pick(X, at, K), _jit_pick(S, at, K), _jit_pick(S[1:], at, K)
+        at = _bin_masks(X, x, K)
+        W_b, V_b, V_n = _jit_pick(W, at), _jit_pick(V, at), _jit_pick(V[1:], at)
+        X_b, S_b, S_n = _jit_pick(X, at), _jit_pick(S, at), _jit_pick(S[1:], at)
         t = dr.clip((x - X_b) / W_b, 0.0, 1.0)
         y = dr.clip(S_b + W_b * (t * V_b + 0.5 * t * t * (V_n - V_b)), 0.0, 1.0)
         return dr.select(t >= 1.0, S_n, y), dr.log(V_b + t * (V_n - V_b))
@@ -449,15 +452,15 @@ class JitNIS:
         K = self.bins
         if self.coupling == "pl":
             Q, S = knots
-            at = lambda k: S[k] <= y  # noqa: E731
-            S_b, Q_b = _jit_pick(S, at, K), _jit_pick(Q, at, K)
-            b = _jit_pick([float(k) for k in range(K)], at, K)
+            at = _bin_masks(S, y, K)
+            S_b, Q_b = _jit_pick(S, at), _jit_pick(Q, at)
+            b = _jit_pick([float(k) for k in range(K)], at)
             t = dr.clip((y - S_b) / Q_b, 0.0, 1.0)
             return (b + t) * (1.0 / K), math.log(K) + dr.log(Q_b)
         W, V, X, S = knots
-        at = lambda k: S[k] <= y  # noqa: E731
-        W_b, V_b, V_n = _jit_pick(W, at, K), _jit_pick(V, at, K), _jit_pick(V[1:], at, K)
-        X_b, S_b = _jit_pick(X, at, K), _jit_pick(S, at, K)
+        at = _bin_masks(S, y, K)
+        W_b, V_b, V_n = _jit_pick(W, at), _jit_pick(V, at), _jit_pick(V[1:], at)
+        X_b, S_b = _jit_pick(X, at), _jit_pick(S, at)
         a2, a1, a0 = 0.5 * W_b * (V_n - V_b), W_b * V_b, S_b - y
         root = dr.sqrt(dr.maximum(a1 * a1 - 4.0 * a2 * a0, 0.0))
         t = dr.clip(-2.0 * a0 / (a1 + root), 0.0, 1.0)
@@ -511,7 +514,10 @@ class JitNIS:
         import drjit as dr
         import mitsuba as mi
         m = dr.width(u2)
-        wo, pdf_wo, pdf_b, pdf_n = output_buffers(m)
+        # fresh zeros to scatter into, the BSDF direction selected in at the end: scattering into
+        # mi.Vector3f(wo_bsdf), a copy sharing the tracer's variables, made Dr.Jit copy the target and
+        # evaluate what was pending per component, running the sampling batch three times per bounce
+        wo, pdf_wo, pdf_b, pdf_n = dr.zeros(mi.Vector3f, m), *(dr.zeros(mi.Float, m) for _ in range(3))
         everything = pick is None
         sampling = dr.arange(mi.UInt32, m) if everything else compress_lanes(pick)
         if dr.width(sampling):
@@ -833,7 +839,7 @@ class NeuralImportanceSampling(TorchGuide):
             training = sum(tensor_bytes(p.grad for p in m.parameters() if p.grad is not None) for m in nets)
             training += tensor_bytes(x for state in self.optimizer.state.values() for x in state.values()
                                      if hasattr(x, "element_size"))
-        jit = self.jit.nbytes if getattr(self, "jit", None) is not None else 0   # the in-kernel copy of the weights
+        jit = 0 if self.jit is None else self.jit.nbytes   # the Dr.Jit copy the kernels read
         return {"method_inference": sum(tensor_bytes(m.parameters()) for m in nets) + jit, "method_training": training,
                 "cache": 0}
 

@@ -51,26 +51,20 @@ class JitMLP:
 
     def __init__(self, sequential):
         import torch.nn as tnn
-        dr, mi = _mi()
-        import drjit.nn as nn
-        weights = [m.weight.detach().float().cpu().numpy() for m in sequential.modules() if isinstance(m, tnn.Linear)]
-        self.in_dims = weights[0].shape[1]
-        self.out_dims = weights[-1].shape[0]
-        packed = nn.pack(*[mi.TensorXf(np.ascontiguousarray(w)) for w in weights], layout="inference")
-        self.views = list(packed) if isinstance(packed, tuple) else [packed]
-        self.nbytes = int(sum(w.size for w in weights) * 4)
+        weights = [m.weight for m in sequential.modules() if isinstance(m, tnn.Linear)]
+        self.in_dims, self.out_dims = weights[0].shape[1], weights[-1].shape[0]
+        self.layers = JitLinears([(w, None) for w in weights])
+        self.nbytes = self.layers.nbytes
 
     def __call__(self, inputs: list) -> list:
-        import drjit.nn as nn
-        dr, _ = _mi()
         if len(inputs) != self.in_dims:
             raise ValueError(f"MLP expects {self.in_dims} inputs, got {len(inputs)}")
-        h = nn.CoopVec(*inputs)
-        last = len(self.views) - 1
-        for k, A in enumerate(self.views):
-            h = nn.matvec(A, h)
+        h = coop(inputs)
+        last = len(self.layers.views) - 1
+        for k in range(last + 1):
+            h = self.layers.apply(k, h)
             if k < last:
-                h = dr.maximum(h, 0.0)
+                h = relu(h)
         return list(h)
 
 
@@ -101,8 +95,6 @@ class JitLinears:
         A, b = self.views[k]
         return nn.matvec(A, h, b) if b is not None else nn.matvec(A, h)
 
-    def in_dims(self, k: int) -> int:
-        return self.shapes[k][0][1]
 
 
 def coop(values: list):
@@ -127,18 +119,6 @@ def one_blob_gaussian(values: list, bins: int = 32) -> list:
             d = (x - (j + 0.5) * (1.0 / bins)) * bins
             d2 = d * d
             out.append(dr.select(d2 > 50.0, 0.0, dr.exp(-0.5 * dr.minimum(d2, 50.0))))
-    return out
-
-
-def output_buffers(width: int, floats: int = 3) -> tuple:
-    """(a Vector3f, ``floats`` Floats) of zeros, evaluated now, for a guide to scatter the answers of
-    its compacted batches into. Scattering into an unevaluated array, or into a copy that shares its
-    variables with another array, makes Dr.Jit copy or materialise the target first and evaluate
-    what is pending, so each output of a batch gets a kernel of its own that recomputes the whole
-    batch (measured: NIS's sampling pass ran three times per bounce, once per component of wo)."""
-    dr, mi = _mi()
-    out = (dr.zeros(mi.Vector3f, width), *(dr.zeros(mi.Float, width) for _ in range(floats)))
-    dr.make_opaque(*out)
     return out
 
 

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from methods.base import ConfigError, Guide
+from methods.base import ConfigError, Guide, torch_columns
 
 
 def require_torch(what: str):
@@ -67,7 +67,6 @@ class RecordTensors(Mapping):
         value = self._records.get(name)
         if value is None:
             return None
-        from methods.base import torch_columns
         return torch_columns(value).to(self._device)
 
     def __getitem__(self, name):
