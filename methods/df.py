@@ -402,10 +402,14 @@ class DistributionFactorization(TorchGuide):
             return UpdateResult(rejected=rejected, stats={"skipped": 1})
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         if self.nrc is not None:
-            F = self._nrc_targets(batch, spp)
-        else:
-            F = (batch["bsdf_cos"] * batch["Li"]).mean(dim=1)
-        self._df_steps(batch, F, spp)
+            self._train_cache(batch, spp)
+        sizes, rows = self._df_subset(batch["pdf"].shape[0], spp)
+        if sizes:
+            # only the records DF trains on need targets (the cache queries are the costly part)
+            sub = {k: (None if v is None else v[rows]) for k, v in batch.items()}
+            del batch
+            F = self._cache_targets(sub) if self.nrc is not None else (sub["bsdf_cos"] * sub["Li"]).mean(dim=1)
+            self._df_steps(sub, F, sizes)
         self.refresh_jit()   # the next pass renders with the new EMA weights
         return UpdateResult(rejected=rejected, cache_train_seconds=self.timing["cache_train_seconds"],
                             cache_query_seconds=self.timing["cache_query_seconds"],
@@ -432,11 +436,11 @@ class DistributionFactorization(TorchGuide):
     def _cache_inputs(self, p, n, wi, roughness, albedo_d, albedo_s):
         return (self._position(p), wi, self._aux(n, roughness), albedo_d, albedo_s)
 
-    def _nrc_targets(self, b, spp):
-        """Train the cache on this pass's records, then rewrite the DF targets (mode 4)."""
+    def _train_cache(self, b, spp):
+        """NRC steps on all of this pass's records, on y = L_s(x_k): the NEE at x_k plus the
+        BSDF-sampled tail, emission at x_k excluded."""
         torch, c = self.torch, self.config
         own = self._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"], b["albedo_specular"])
-        # L_s(x_k) estimate: NEE at x_k plus the BSDF-sampled tail, emission at x_k excluded
         y = b["Ls_nee"] + b["bsdf_cos"] * b["Li"] / b["pdf"][:, None]
         n = y.shape[0]
         # a pass of spp samples is treated as spp of DF's 1-spp frames: one frame's plan, spp times
@@ -451,37 +455,53 @@ class DistributionFactorization(TorchGuide):
             out = self.nrc.step(tuple(x[idx] for x in own), y[idx])
             self.stats["nrc_steps"] += 1
             self.stats["skipped_nonfinite_steps"] += int(bool(out.get("skipped", False)))
-        t1 = time.perf_counter()
-        self.timing["cache_train_seconds"] += t1 - t0
+        self.timing["cache_train_seconds"] += time.perf_counter() - t0
+
+    def _cache_targets(self, b):
+        """DF's targets F (mode 4) for records ``b`` from the trained cache's EMA: Ŝ at each record's
+        vertex (the normalisation) and at its next vertex where that is a smooth surface (the
+        replacement; elsewhere the MC value stays and no query is made)."""
+        torch, c = self.torch, self.config
+        t0 = time.perf_counter()
         cache = self.nrc.ema.module
-        S_own = self.infer_in_batches(cache, own)
+        S_own = self.infer_in_batches(cache, self._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"],
+                                                                 b["albedo_diffuse"], b["albedo_specular"]))
         nxt = self._cache_inputs(b["next_p"], b["next_n"], -b["wo"], b["next_roughness"],
                                  b["next_albedo_diffuse"], b["next_albedo_specular"])
-        S_next = self.infer_in_batches(cache, nxt)
-        self.stats["nrc_negative_clamped"] += int(((S_next < 0).any(dim=1) & b["next_query"]).sum())
-        self.timing["cache_query_seconds"] += time.perf_counter() - t1
-        return rewrite_targets(b["bsdf_cos"], b["Li"], b["next_Le"], b["next_query"], S_own, S_next,
-                               c.nrc_clamp_negative)
+        smooth = b["next_query"]
+        if bool(smooth.all()):
+            S_next = self.infer_in_batches(cache, nxt)
+        else:
+            S_next = torch.zeros_like(S_own)
+            if bool(smooth.any()):
+                S_next[smooth] = self.infer_in_batches(cache, tuple(x[smooth] for x in nxt))
+        self.stats["nrc_negative_clamped"] += int(((S_next < 0).any(dim=1) & smooth).sum())
+        self.timing["cache_query_seconds"] += time.perf_counter() - t0
+        return rewrite_targets(b["bsdf_cos"], b["Li"], b["next_Le"], smooth, S_own, S_next, c.nrc_clamp_negative)
 
-    def _df_steps(self, b, F, spp):
+    def _df_subset(self, n, spp):
+        """(batch sizes of this pass's DF steps, the records they use, in step order): a uniform random
+        subset (or the first records, ``training_subset: prefix``). Drawn after the cache's steps."""
         torch, c = self.torch, self.config
-        n = F.shape[0]
         sizes = batch_plan(n // spp, int(c.batch * self.scale), max(int(c.min_batch * self.scale), 1),
                            c.steps_per_frame) * spp
-        if not sizes:
-            return
         total = sum(sizes)
         if c.training_subset == "random":
-            order = torch.randperm(n, generator=self.generator)[:total].to(self.device)
+            rows = torch.randperm(n, generator=self.generator)[:total].to(self.device)
         else:
-            order = torch.arange(total, device=self.device)
+            rows = torch.arange(total, device=self.device)
+        return sizes, rows
+
+    def _df_steps(self, b, F, sizes):
+        """DF steps on consecutive chunks of ``sizes`` records of ``b`` (already the drawn subset)."""
+        c = self.config
         u, v = dir_to_square_theta_torch(b["wo"])
         aux = self._aux(b["n"], b["roughness"])
         pos = self._position(b["p"])
         u_cond = self.trainer.net.u_condition(u, c.interpolation)
         start = 0
         for size in sizes:
-            idx = order[start:start + size]
+            idx = slice(start, start + size)
             start += size
             out = self.trainer.step(dict(pos=pos[idx], wi=b["wi"][idx], aux=aux[idx], u=u[idx], v=v[idx],
                                          u_cond=u_cond[idx], F=F[idx], p=b["pdf"][idx]))

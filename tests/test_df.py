@@ -262,7 +262,32 @@ def test_cache_queries_in_batches_equal_one_call_and_record_bytes_need_no_copy()
     batched = g.infer_in_batches(g.nrc.ema.module, own)
     assert batched.shape == whole.shape and torch.isfinite(whole).all()
     assert torch.allclose(batched, whole, rtol=1e-5, atol=1e-7)
-    assert torch.isfinite(g._nrc_targets(b, 4)).all()   # the rewrite through the batched path
+    g._train_cache(b, 4)
+    assert torch.isfinite(g._cache_targets(b)).all()   # the rewrite through the batched path
+
+
+def test_targets_on_the_drawn_subset_equal_the_whole_pass_rewrite():
+    """DF's targets are computed only for the records its steps use, and the cache is asked at a next
+    vertex only where that is a smooth surface: F on the subset equals the rewrite of every record with
+    every cache value (what the update did before), taken at the subset's rows."""
+    s, t, g = trained(passes=2)
+    b = g._select(t.render_pass(4, 901, collect=True).records)
+    n = b["p"].shape[0]
+    b["next_query"] = b["next_query"] & (torch.arange(n) % 3 != 0)      # some misses among the records
+    g._train_cache(b, 4)
+    sizes, rows = g._df_subset(n, 4)
+    assert 0 < rows.numel() == sum(sizes) <= n
+    cache = g.nrc.ema.module
+    with torch.inference_mode():
+        S_own = cache(*g._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"],
+                                       b["albedo_specular"]))
+        S_next = cache(*g._cache_inputs(b["next_p"], b["next_n"], -b["wo"], b["next_roughness"],
+                                        b["next_albedo_diffuse"], b["next_albedo_specular"]))
+    whole = df.rewrite_targets(b["bsdf_cos"], b["Li"], b["next_Le"], b["next_query"], S_own, S_next)
+    sub = {k: (None if v is None else v[rows]) for k, v in b.items()}
+    F = g._cache_targets(sub)
+    assert F.shape == (rows.numel(),) and bool((~sub["next_query"]).any())
+    assert torch.allclose(F, whole[rows], rtol=1e-5, atol=1e-7)
 
 
 def test_ema_weights_are_the_ones_used_for_guiding():

@@ -189,19 +189,30 @@ class TorchGuide(Guide):
                 module.to(self.device)
             self.box = tuple(x.to(self.device) for x in self.box)
 
-    #: rows per call when a network is evaluated on a whole pass's records (``infer_in_batches``):
-    #: its activations then take (rows x width) floats, not (records x width)
-    INFER_ROWS = 2 ** 18
+    #: rows per call when a network is evaluated on a whole pass's records (``infer_in_batches``): its
+    #: activations then take (rows x width) floats, not (records x width). On the CPU a chunk whose
+    #: activations stay in the core's cache is also the fast one: the NRC on 400k rows, 2-core CPU, ran at
+    #: 0.55 us per row in chunks of 2^13 (64 floats x 8192 = 2 MB per layer) against 1.32 us in chunks of
+    #: 2^18; a GPU wants large calls. ``INFER_ROWS`` (an int) overrides both.
+    INFER_ROWS_CPU = 2 ** 13
+    INFER_ROWS_GPU = 2 ** 18
+    INFER_ROWS = None
+
+    def infer_rows(self) -> int:
+        if self.INFER_ROWS is not None:
+            return int(self.INFER_ROWS)
+        return self.INFER_ROWS_CPU if self.device.type == "cpu" else self.INFER_ROWS_GPU
 
     def infer_in_batches(self, net, inputs) -> "torch.Tensor":
-        """``net(*inputs)`` under inference_mode, ``INFER_ROWS`` rows at a time, so the memory of a
+        """``net(*inputs)`` under inference_mode, :meth:`infer_rows` rows at a time, so the memory of a
         large pass's evaluation depends on that size, not on the pass's record count."""
         torch = self.torch
         n = inputs[0].shape[0]
+        rows = self.infer_rows()
         with torch.inference_mode():
-            if n <= self.INFER_ROWS:
+            if n <= rows:
                 return net(*inputs)
-            parts = [net(*(x[i:i + self.INFER_ROWS] for x in inputs)) for i in range(0, n, self.INFER_ROWS)]
+            parts = [net(*(x[i:i + rows] for x in inputs)) for i in range(0, n, rows)]
             return torch.cat(parts)
 
     # ---- Dr.Jit <-> torch ---------------------------------------------------------------------------
