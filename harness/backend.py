@@ -152,6 +152,8 @@ def provenance() -> dict:
         info["libllvm"] = os.environ.get("DRJIT_LIBLLVM_PATH")
     else:
         info["device"] = f"cuda: {gpu_model()}"
+    from methods.blocks import native
+    info["grid_kernels"] = native.status()   # the C training kernels of grid methods, or why they are off
     info["git"] = git_revision()
     return info
 

@@ -33,7 +33,9 @@ Implementation notes (no behavioural difference for the inputs DF produces):
 * The first MLP layer is evaluated as a sum of one matrix product per input block plus the row sums of the
   padding columns (the ones' contribution), instead of concatenating the 64/80-wide input; this is the same
   function and the same parameters (``theta_input``/``phi_input`` still build the padded inputs).
-* The θ and φ grids have the same geometry, so one lookup (rows and weights) serves both.
+* The θ and φ grids have the same geometry, so one lookup (rows and weights) serves both, and one
+  autograd node: its backward finds both tables' touched rows in one pass of the C kernel
+  (:mod:`methods.blocks.native`; the PyTorch row reduction where that is unavailable).
 """
 from __future__ import annotations
 
@@ -46,7 +48,7 @@ import torch.nn as nn
 from methods.blocks.color import REC601_LUMA, luminance
 from methods.blocks.density1d import MODES, bin_densities, check_mode, pdf_1d, sample_1d  # noqa: F401
 from methods.blocks.encodings import (DenseGrid, aux_features, frequency_encoding, vertex_aux, one_blob,  # noqa: F401
-                                     one_blob_gaussian, spherical_harmonics_deg4, triangle_wave)
+                                     one_blob_gaussian, interpolate_tables, spherical_harmonics_deg4, triangle_wave)
 from methods.blocks.mlp import first_layer, matrices, mlp, ones, pad16
 from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch, square_to_dir_theta_torch
 from methods.blocks.torch_guide import milliseconds_per_call as ms
@@ -127,8 +129,8 @@ class DFNetwork(nn.Module):
         pos, wi, aux = pos.contiguous(), wi.contiguous(), aux.contiguous()
         index, weight = self.theta_grid.lookup(pos)
         sh, ob = self._direction_aux(wi, aux)
-        g_theta = self.theta_grid.interpolate(index, weight)
-        return g_theta, torch.cat([self.phi_grid.interpolate(index, weight), sh, ob], dim=1)
+        g_theta, g_phi = interpolate_tables([self.theta_grid, self.phi_grid], index, weight)
+        return g_theta, torch.cat([g_phi, sh, ob], dim=1)
 
     def encode(self, pos, wi, aux) -> tuple[torch.Tensor, torch.Tensor]:
         """(θ-net input (B, 64), φ features (B, 60)), materialised (the fast paths never build the former)."""

@@ -35,43 +35,66 @@ def _scatter_add_rows(n_rows: int, index: torch.Tensor, src: torch.Tensor) -> to
     return torch.zeros(n_rows, f, dtype=src.dtype, device=src.device).index_add_(0, index, src)
 
 
-#: a row-sparse grid (``DenseGrid(row_sparse_grad=True)``) hands back rows while a batch's corner count is
-#: at most this many times the table's rows, else a dense gradient (see ``_GridInterpolate.backward``).
-#: DF step, rows vs dense, interleaved, uniform positions (the worst case for rows), 2-core CPU:
-#: 180 vs 203 ms at 1.01x (2^14 records), 261 vs 245 ms at 1.52x, 292 vs 270 ms at 2.03x.
+#: on the PyTorch path a row-sparse grid (``DenseGrid(row_sparse_grad=True)``) hands back rows while a
+#: batch's corner count is at most this many times the table's rows, else a dense gradient (see
+#: ``_GridInterpolate.backward``). DF step, rows vs dense, interleaved, uniform positions (the worst case
+#: for rows), 2-core CPU: 180 vs 203 ms at 1.01x (2^14 records), 261 vs 245 ms at 1.52x, 292 vs 270 ms
+#: at 2.03x. With the C kernels (methods.blocks.native) rows win at every size measured (DF step at 2^15,
+#: 2^16, 2^17 records: 197 vs 286, 336 vs 425, 700 vs 932 ms), so they always hand back rows.
 ROW_SPARSE_UP_TO = 1.25
 
 
 class _GridInterpolate(torch.autograd.Function):
-    """out[b, l] = sum_c weight[b, l, c] * table[index[b, l, c]]; the gradient goes to the table only.
-    Saves just the indices and weights (not the gathered corner features)."""
+    """out_t[b, l] = sum_c weight[b, l, c] * table_t[index[b, l, c]] for each table t sharing one lookup;
+    the gradient goes to the tables only. Saves just the indices and weights (not the gathered corner
+    features)."""
 
     @staticmethod
-    def forward(ctx, table, index, weight, row_sparse=False):
+    def forward(ctx, index, weight, row_sparse, *tables):
         b, levels, corners = index.shape
         ctx.save_for_backward(index, weight)
-        ctx.n_rows = table.shape[0]
-        ctx.row_sparse_table = table if row_sparse else None
-        if table.device.type == "cpu":   # fused gather + weighted sum (fbgemm), no (B, L, 8, F) temporary
-            out = nn.functional.embedding_bag(index.reshape(-1, corners), table,
-                                              per_sample_weights=weight.reshape(-1, corners), mode="sum")
-            return out.view(b, levels, table.shape[1])
-        feats = _gather_rows(table, index.reshape(-1)).view(b, levels, corners, table.shape[1])
-        return torch.einsum("blc,blcf->blf", weight, feats)
+        ctx.n_rows = tables[0].shape[0]
+        ctx.row_sparse_tables = tables if row_sparse else None
+        outs = []
+        for table in tables:
+            if table.device.type == "cpu":   # fused gather + weighted sum (fbgemm), no (B, L, 8, F) temporary
+                out = nn.functional.embedding_bag(index.reshape(-1, corners), table,
+                                                  per_sample_weights=weight.reshape(-1, corners), mode="sum")
+                outs.append(out.view(b, levels, table.shape[1]))
+            else:
+                feats = _gather_rows(table, index.reshape(-1)).view(b, levels, corners, table.shape[1])
+                outs.append(torch.einsum("blc,blcf->blf", weight, feats))
+        return tuple(outs) if len(outs) > 1 else outs[0]
 
     @staticmethod
-    def backward(ctx, grad_out):
+    def backward(ctx, *grad_outs):
         index, weight = ctx.saved_tensors
-        src = weight[..., None] * grad_out[:, :, None, :]
-        # rows and values to the table itself (training.add_row_gradient) while the batch's corners are
-        # at most ROW_SPARSE_UP_TO x the table's rows; past that most rows are touched and the dense
-        # gradient is as cheap
-        if ctx.row_sparse_table is not None and index.numel() <= ROW_SPARSE_UP_TO * ctx.n_rows:
-            from methods.blocks.training import add_row_gradient
-            add_row_gradient(ctx.row_sparse_table, index.reshape(-1), src.reshape(-1, src.shape[-1]))
-            return None, None, None, None
-        grad_table = _scatter_add_rows(ctx.n_rows, index.reshape(-1), src.reshape(-1, src.shape[-1]))
-        return grad_table, None, None, None
+        tables = ctx.row_sparse_tables
+        # rows and values to the tables themselves (training.row_gradients_to_tables): always with the C
+        # kernel, on the PyTorch path while the batch's corners are at most ROW_SPARSE_UP_TO x the
+        # table's rows (past that most rows are touched and its dense gradient is as cheap)
+        if tables is not None:
+            from methods.blocks import training
+            if (training.native_row_gradients(tables, index, grad_outs)
+                    or index.numel() <= ROW_SPARSE_UP_TO * ctx.n_rows):
+                training.row_gradients_to_tables(tables, index, weight, grad_outs)
+                return (None, None, None) + (None,) * len(grad_outs)
+        grads = []
+        for g in grad_outs:
+            src = weight[..., None] * g[:, :, None, :]
+            grads.append(_scatter_add_rows(ctx.n_rows, index.reshape(-1), src.reshape(-1, src.shape[-1])))
+        return (None, None, None, *grads)
+
+
+def interpolate_tables(grids, index: torch.Tensor, weight: torch.Tensor) -> list:
+    """Each grid's features (B, L*F) at one lookup (``index``, ``weight`` from any of them: they must
+    share a geometry). One autograd node for all, so a row-sparse backward finds the touched rows once
+    for every table."""
+    tables = [g.table for g in grids]
+    row_sparse = all(g.row_sparse_grad and g.table.requires_grad for g in grids)
+    outs = _GridInterpolate.apply(index, weight, row_sparse, *tables)
+    outs = outs if isinstance(outs, tuple) else (outs,)
+    return [o.reshape(index.shape[0], g.n_output_dims) for o, g in zip(outs, grids)]
 
 
 class DenseGrid(nn.Module):
@@ -162,8 +185,7 @@ class DenseGrid(nn.Module):
         return index, weight
 
     def interpolate(self, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        out = _GridInterpolate.apply(self.table, index, weight, self.row_sparse_grad and self.table.requires_grad)
-        return out.reshape(index.shape[0], self.n_output_dims)
+        return interpolate_tables([self], index, weight)[0]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.interpolate(*self.lookup(x))

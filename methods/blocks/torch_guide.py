@@ -41,11 +41,12 @@ def tensor_bytes(tensors) -> int:
 
 
 def training_bytes(net, optimizers) -> int:
-    """Raw weights, their gradients and the optimizers' moments: what only training needs."""
+    """Raw weights, their gradients (with the row-gradient kernel's scratch table) and the optimizers'
+    moments: what only training needs."""
     if net is None:
         return 0
     from methods.blocks.training import row_gradient
-    rows = [row_gradient(p) for p in net.parameters()]
+    rows = [row_gradient(p) for p in net.parameters()] + [getattr(p, "_row_scratch", None) for p in net.parameters()]
     total = (tensor_bytes(net.parameters()) + tensor_bytes(p.grad for p in net.parameters() if p.grad is not None)
              + tensor_bytes(t for r in rows if r is not None for t in r))
     for opt in optimizers:

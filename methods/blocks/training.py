@@ -18,8 +18,10 @@ from methods.blocks.encodings import _scatter_add_rows
 # A dense grid's gradient touches at most batch x levels x 8 of its ~1 M rows. Written densely it costs
 # a 16 MB zero fill and scatter per table, a scan to find the touched rows and a dense (masked) Adam
 # update; a grid built with ``row_sparse_grad=True`` instead leaves ``p.grad`` None and gives the table
-# its touched rows and their summed gradients (:func:`add_row_gradient`), which :class:`MaskedAdam` and
-# its finiteness check read (:func:`row_gradient`); :func:`zero_grad` clears both kinds.
+# its touched rows and their summed gradients (:func:`row_gradients_to_tables`), which :class:`MaskedAdam`
+# and its finiteness check read (:func:`row_gradient`); :func:`zero_grad` clears both kinds. On float32
+# CPU tables the C kernels of :mod:`methods.blocks.native` do the reduction and the row update;
+# :func:`add_row_gradient` and :meth:`MaskedAdam._rows_update` are the PyTorch reference.
 def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
     """Add rows ``index`` (flat, K) with values ``src`` (K, F) to ``p``'s row gradient, kept as (unique
     rows ascending, their sums); rows whose sum is exactly zero are left out, as the dense masked update
@@ -40,6 +42,52 @@ def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) ->
     if not bool(nonzero.all()):
         rows, values = rows[nonzero], values[nonzero]
     p._row_grad = (rows, values)
+
+
+def _give_row_gradient(p: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> None:
+    """Set (or merge into) ``p``'s row gradient from already reduced, ascending ``rows``."""
+    if row_gradient(p) is not None:
+        add_row_gradient(p, rows, values)
+        return
+    nonzero = values.ne(0).any(dim=1)
+    if not bool(nonzero.all()):
+        rows, values = rows[nonzero], values[nonzero]
+    p._row_grad = (rows, values.contiguous())
+
+
+def native_row_gradients(tables, index: torch.Tensor, grad_outs) -> bool:
+    """Whether :func:`row_gradients_to_tables` runs the C kernel for these tensors (float32 tables and
+    gradients, int32 rows, all on the CPU, the library built)."""
+    from methods.blocks import native
+    return (index.dtype == torch.int32 and native.usable(index, *tables)
+            and all(t.dtype == torch.float32 and g.dtype == torch.float32 for t, g in zip(tables, grad_outs)))
+
+
+def row_gradients_to_tables(tables, index: torch.Tensor, weight: torch.Tensor, grad_outs) -> None:
+    """The backward of tables sharing one grid lookup (``index``, ``weight`` (B, L, corners), one
+    ``grad_outs[t]`` (B, L, F_t) per table): each table gets its touched rows and their sums
+    sum_c weight * grad_out. Float32 CPU tables: one pass of the C kernel for all of them (it keeps a
+    zeroed (rows, sum F_t) scratch table on the first one); otherwise :func:`add_row_gradient` per table."""
+    if native_row_gradients(tables, index, grad_outs):
+        from methods.blocks import native
+        b, levels, corners = index.shape
+        cols = sum(g.shape[-1] for g in grad_outs)
+        n_rows = tables[0].shape[0]
+        scratch = getattr(tables[0], "_row_scratch", None)
+        if scratch is None or scratch[0].shape != (n_rows, cols):
+            scratch = (torch.zeros(n_rows, cols), torch.zeros(n_rows, dtype=torch.uint8))
+            tables[0]._row_scratch = scratch
+        grad = torch.cat([g.reshape(b * levels, -1) for g in grad_outs], dim=1)
+        rows, values = native.row_gradients(index.reshape(-1), weight.reshape(-1), grad, corners, n_rows, *scratch)
+        start = 0
+        for t, g in zip(tables, grad_outs):
+            f = g.shape[-1]
+            _give_row_gradient(t, rows, values[:, start:start + f])
+            start += f
+        return
+    for t, g in zip(tables, grad_outs):
+        src = weight[..., None] * g[:, :, None, :]
+        add_row_gradient(t, index.reshape(-1), src.reshape(-1, src.shape[-1]))
 
 
 def row_gradient(p: torch.Tensor):
@@ -122,10 +170,7 @@ class MaskedAdam(torch.optim.Optimizer):
                     state["calls"] = state.get("calls", 0) + 1
                     if sparse is not None:
                         rows, g_r = sparse
-                        g_r = g_r.view((-1,) + p.shape[1:])
-                        if l2:
-                            g_r = g_r + l2 * p.detach().index_select(0, rows)
-                        self._rows_update(p, rows, g_r, m, v, state, lr, b1, b2, eps)
+                        self._rows_update(p, rows, g_r.view((-1,) + p.shape[1:]), m, v, state, lr, b1, b2, eps, l2)
                     else:
                         self._masked_update(p, g, m, v, state, lr, b1, b2, eps)
                 else:
@@ -137,11 +182,18 @@ class MaskedAdam(torch.optim.Optimizer):
                     p.addcdiv_(m, v.sqrt().add_(eps), value=-lr_t)
         return True
 
-    def _rows_update(self, p, rows, g_r, m, v, state, lr, b1, b2, eps):
-        """Adam on the given rows only (gather, update, scatter back); every other row keeps its value,
-        moments and step count."""
+    def _rows_update(self, p, rows, g_r, m, v, state, lr, b1, b2, eps, l2=0.0):
+        """Adam on the given rows only (gather, update, scatter back; one C loop for float32 CPU
+        tables); every other row keeps its value, moments and step count. ``l2`` x the row's value is
+        added to its gradient."""
+        from methods.blocks import native
         steps = state["step"]
         table = self._lr_table(state, lr, b1, b2, p.dtype, p.device)
+        if p.dtype == torch.float32 and p.dim() == 2 and p.is_contiguous() and native.usable(p):
+            native.adam_rows(p.data, m, v, steps, rows, g_r, table, b1, b2, eps, l2)
+            return
+        if l2:
+            g_r = g_r + l2 * p.detach().index_select(0, rows)
         t = steps.index_select(0, rows) + 1
         steps.index_copy_(0, rows, t)
         m_r = m.index_select(0, rows).lerp_(g_r, 1.0 - b1)
