@@ -176,8 +176,7 @@ class JitDF:
         self.n_theta, self.oneblob_bins, self.triangle_frequencies = net.n_theta, net.oneblob_bins, net.triangle_frequencies
         self.theta_pad, self.phi_pad = net.theta_pad, net.phi_pad
         self.grid = jit_nn.JitDenseGrid(net.theta_grid)          # θ and φ grids share one geometry
-        self.theta_table = jit_nn.JitDenseGrid.table(net.theta_grid)
-        self.phi_table = jit_nn.JitDenseGrid.table(net.phi_grid)
+        self.tables = jit_nn.JitDenseGrid.table(net.theta_grid, net.phi_grid)   # interleaved: one gather per corner
         self.theta_mlp, self.phi_mlp = jit_nn.JitMLP(net.theta_mlp), jit_nn.JitMLP(net.phi_mlp)
         self.position = jit_nn.BoxMap(box)
         self.nbytes = int(4 * (2 * net.theta_grid.table.numel())) + self.theta_mlp.nbytes + self.phi_mlp.nbytes
@@ -189,7 +188,8 @@ class JitDF:
         rows = self.grid.lookup(pos)
         shared = jn.spherical_harmonics_deg4(query.wi) + jn.one_blob(jn.vertex_aux(query.n, query.roughness),
                                                                      self.oneblob_bins)
-        return self.grid.interpolate(self.theta_table, rows), self.grid.interpolate(self.phi_table, rows), shared
+        g_theta, g_phi = self.grid.interpolate_many(self.tables, rows, 2)
+        return g_theta, g_phi, shared
 
     def theta(self, enc) -> list:
         g_theta, _, shared = enc

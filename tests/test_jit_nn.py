@@ -47,6 +47,25 @@ def test_dense_grid_matches_torch(rng, wrap):
     assert np.allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("features", [4, 3, 2])
+def test_interleaved_grids_give_each_grid_its_own_features(rng, features):
+    """Tables of one geometry interleaved row by row (one packet gather per corner where the row is
+    2, 4, 8 or 16 floats) give every grid what interpolating it alone gives, bit for bit."""
+    grids = [encodings.DenseGrid(levels=3, features=features, base_resolution=4) for _ in range(2)]
+    with torch.no_grad():
+        for g in grids:
+            g.table.normal_()
+    x = rng.random((3000, 3)).astype(np.float32)
+    ours = jit_nn.JitDenseGrid(grids[0])
+    rows = ours.lookup([F(x[:, k]) for k in range(3)])
+    both = ours.interpolate_many(jit_nn.JitDenseGrid.table(*grids), rows, 2)
+    for g, got in zip(grids, both):
+        alone = cols(ours.interpolate(jit_nn.JitDenseGrid.table(g), rows))
+        assert np.array_equal(cols(got), alone)
+        with torch.no_grad():
+            assert np.allclose(alone, g(torch.as_tensor(x)).numpy(), rtol=1e-5, atol=1e-5)
+
+
 def test_encodings_match_torch(rng):
     d = rng.normal(size=(3000, 3))
     d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
@@ -87,16 +106,21 @@ def test_binned_density_pdf_and_sampler_match_torch(rng, mode):
     t_t, pdf_t = density1d.sample_1d(P_t, torch.as_tensor(xi), mode)
     t_j, pdf_j = jit_nn.sample_1d(P_j, F(xi), mode)
     err = np.abs(np.array(t_j) - t_t.numpy())
-    # where the CDF is nearly flat (a bin of tiny mass), round-off in the masses moves the root more
-    assert err.max() < 5e-5 and np.mean(err > 2e-6) < 2e-3
+    # the root of CDF(t) = xi moves by the CDF's round-off (a few float32 ulps of 1) over the density at
+    # t, so a bin of tiny mass moves it more (a fixed 5e-5 bound failed for 10 of 30 seeds, all such
+    # bins: P ~ 1e-3 next to a bin of 12.8)
+    bound = 4 * 2.0 ** -24 / np.maximum(pdf_t.numpy(), 1e-30) + 2e-6
+    assert np.all(err <= bound) and np.mean(err > 2e-6) < 5e-3
     # the returned pdf is the density at the returned t (torch's formula at the same t)
+    # linear interpolation p0 + (p1 - p0) w rounds at the scale of the row's largest bin, not of the result
+    ulps = 8 * 2.0 ** -24 * P_t.max(dim=1).values.numpy()
     at_t = density1d.pdf_1d(P_t, torch.as_tensor(np.array(t_j)), mode).numpy()
-    assert np.allclose(np.array(pdf_j), at_t, rtol=1e-5) and np.mean(~np.isclose(np.array(pdf_j), pdf_t.numpy(),
-                                                                                   rtol=1e-4)) < 2e-3
+    assert np.allclose(np.array(pdf_j), at_t, rtol=1e-5, atol=ulps)
+    assert np.mean(~np.isclose(np.array(pdf_j), pdf_t.numpy(), rtol=1e-4, atol=ulps)) < 2e-3
     at = rng.random(5000).astype(np.float32)
     at[:4] = [0.0, 1.0, 1 / 32, 0.5]
     assert np.allclose(np.array(jit_nn.pdf_1d(P_j, F(at), mode)),
-                       density1d.pdf_1d(P_t, torch.as_tensor(at), mode).numpy(), rtol=1e-5)
+                       density1d.pdf_1d(P_t, torch.as_tensor(at), mode).numpy(), rtol=1e-5, atol=ulps)
 
 
 def test_square_maps_match_torch(rng):

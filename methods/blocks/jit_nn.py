@@ -143,10 +143,13 @@ class JitDenseGrid:
         self.wrap_levels = {lvl for lvl, _, _ in grid._wrap_levels}
 
     @staticmethod
-    def table(grid):
-        """The grid's (entries, features) table as one flat ``mi.Float``."""
+    def table(*grids):
+        """The grids' (entries, features) tables as one flat ``mi.Float``; several grids of one geometry
+        are interleaved row by row (row r holds every grid's features of entry r), so one packet load
+        per corner serves all of them (:meth:`interpolate_many`)."""
         _, mi = _mi()
-        return mi.Float(np.ascontiguousarray(grid.table.detach().float().cpu().numpy()).reshape(-1))
+        rows = [np.ascontiguousarray(g.table.detach().float().cpu().numpy()) for g in grids]
+        return mi.Float(np.ascontiguousarray(np.concatenate(rows, axis=1)).reshape(-1))
 
     def lookup(self, pos: list) -> list:
         """Per level, the 8 corners' (table row, smoothstep weight), corner c = 4 dx + 2 dy + dz
@@ -186,21 +189,32 @@ class JitDenseGrid:
 
     def interpolate(self, table, lookup: list) -> list:
         """level-major features sum_c w_c table[row_c] (``DenseGrid.interpolate``)."""
+        return self.interpolate_many(table, lookup, 1)[0]
+
+    def interpolate_many(self, table, lookup: list, count: int) -> list:
+        """The features of ``count`` grids interleaved in ``table`` (:meth:`table`), one list each. A
+        corner's row of count x features floats is one packet gather when that is 2, 4, 8 or 16 floats
+        (on door's DF-L pass one 8-float gather per corner instead of two 4-float ones: 0.524 vs 0.552 s,
+        2-core CPU); the weighted sums run in the same order as for a single grid."""
         dr, mi = _mi()
         f = self.features
-        vec = {4: mi.Vector4f, 3: mi.Vector3f, 2: mi.Vector2f}.get(f)
-        out = []
+        width = f * count
+        outs = [[] for _ in range(count)]
         for corners in lookup:
-            acc = [None] * f
+            acc = [None] * width
             for row, w in corners:
-                if vec is not None:
-                    g = dr.gather(vec, table, row)
-                    vals = [g[k] for k in range(f)]
+                if width in (2, 4, 8, 16):
+                    g = dr.gather(mi.ArrayXf, table, row, shape=(width, dr.width(row)))
+                    vals = [g[k] for k in range(width)]
+                elif width == 3:
+                    g = dr.gather(mi.Vector3f, table, row)
+                    vals = [g.x, g.y, g.z]
                 else:
-                    vals = [dr.gather(mi.Float, table, row * f + k) for k in range(f)]
+                    vals = [dr.gather(mi.Float, table, row * width + k) for k in range(width)]
                 acc = [w * v if a is None else dr.fma(w, v, a) for a, v in zip(acc, vals)]
-            out.extend(acc)
-        return out
+            for t in range(count):
+                outs[t].extend(acc[t * f:(t + 1) * f])
+        return outs
 
 
 # ---- encodings --------------------------------------------------------------------------------------
