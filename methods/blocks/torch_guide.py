@@ -93,6 +93,7 @@ class RecordTensors(Mapping):
         system: the harness reads only a pass's ``counts`` after the update, so a guide that has its
         rows need not hold the pass twice (2.4 GB per copy at 1280x720 once DF-L guides)."""
         out = {}
+        released = self._records.nbytes() if release else 0
         for name in (self._names if names is None else names):
             if name in skip:
                 continue
@@ -102,10 +103,17 @@ class RecordTensors(Mapping):
                 if release:
                     self._records.set(name, None)
             del x
-        if release:
+        if released >= self.FLUSH_ABOVE_BYTES:
             import drjit as dr
             dr.flush_malloc_cache()   # freed Dr.Jit blocks would otherwise stay cached, unusable by torch
         return out
+
+    #: a pass whose released records reach this size hands Dr.Jit's freed blocks back to the system
+    #: (1280x720 DF-L: 2.4 GB per copy, the 8 GB bound needs it). Smaller passes keep them cached: the
+    #: next pass would fault every page in again, and on this VM that cost more than the update saved
+    #: (door DF-L, 16 spp per pass: training pass 5.2-5.9 s with the flush, 2.4-2.8 s without; peak RSS
+    #: 2.65 -> 2.95 GB)
+    FLUSH_ABOVE_BYTES = 2 ** 30
 
 
 class TorchGuide(Guide):
