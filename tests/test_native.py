@@ -163,6 +163,22 @@ def test_df_train_steps_with_the_kernels_follow_the_reference(monkeypatch):
         assert torch.allclose(a, b, rtol=1e-3, atol=1e-6)
 
 
+def test_rows_outside_the_table_raise_and_change_nothing():
+    """The kernels check every row before writing: an index past the table raises, the scratch stays
+    zero, an Adam step on a bad row leaves the table and its state as they were."""
+    n_rows = 64
+    scratch, mark = torch.zeros(n_rows, 4), torch.zeros(n_rows, dtype=torch.uint8)
+    index = torch.tensor([3, 5, 64, 7], dtype=torch.int32)
+    with pytest.raises(IndexError, match="row 64"):
+        native.row_gradients(index, torch.ones(4), torch.ones(1, 4), 4, n_rows, scratch, mark)
+    assert not scratch.any() and not mark.any()
+    p, m, v = torch.randn(n_rows, 4), torch.zeros(n_rows, 4), torch.zeros(n_rows, 4)
+    steps, before = torch.zeros(n_rows, dtype=torch.int32), p.clone()
+    with pytest.raises(IndexError, match="row 70"):
+        native.adam_rows(p, m, v, steps, torch.tensor([1, 70]), torch.ones(2, 4), torch.ones(8), 0.9, 0.99, 1e-15, 0.0)
+    assert torch.equal(p, before) and not steps.any() and not m.any()
+
+
 def test_kernels_off_fall_back_to_the_reference(torch_path):
     grid, = _grids(9, n=1)
     (grid(torch.rand(50, 3)) ** 2).sum().backward()

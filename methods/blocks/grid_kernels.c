@@ -16,13 +16,16 @@
 /* For corner k (row index[k], weight weight[k], query row k / corners): scratch[row] += weight * grad[k /
  * corners] (cols floats per row), mark[row] = 1. Then, in ascending row order, each marked row is
  * written to rows_out / values_out, its scratch row and mark cleared (both are left all zero, ready for
- * the next call). Returns the number of touched rows. */
+ * the next call). Returns the number of touched rows, or -1 - k if corner k names a row outside the
+ * table (nothing is then written to the outputs; the caller clears the scratch). */
 int64_t grid_row_gradients(const int32_t *index, const float *weight, int64_t n_corners, int64_t corners,
                            const float *grad, int64_t cols, float *scratch, uint8_t *mark, int64_t n_rows,
                            int64_t *rows_out, float *values_out)
 {
     for (int64_t k = 0; k < n_corners; ++k) {
         const int64_t r = index[k];
+        if (r < 0 || r >= n_rows)
+            return -1 - k;
         const float w = weight[k];
         const float *g = grad + (k / corners) * cols;
         float *acc = scratch + r * cols;
@@ -46,12 +49,16 @@ int64_t grid_row_gradients(const int32_t *index, const float *weight, int64_t n_
 /* Adam with per-row step counters on the given rows of one table (cols floats per row), tiny-cuda-nn's
  * form: t = ++steps[row]; m += (1 - b1)(g - m); v = b2 v + (1 - b2) g^2;
  * p -= lr_table[t] m / (sqrt(v) + eps), with lr_table[t] = lr sqrt(1 - b2^t) / (1 - b1^t). grad holds
- * the rows' gradients in the order of rows (l2 times the row's value is added to each). */
-void adam_rows(float *param, float *exp_avg, float *exp_avg_sq, int32_t *steps, const int64_t *rows,
-               const float *grad, int64_t n, int64_t cols, const float *lr_table, float b1, float b2,
-               float eps, float l2)
+ * the rows' gradients in the order of rows (l2 times the row's value is added to each). Returns 0, or
+ * -1 - i (before changing anything) if rows[i] is outside the table or its step would pass the lr table. */
+int64_t adam_rows(float *param, float *exp_avg, float *exp_avg_sq, int32_t *steps, int64_t n_rows,
+                  const int64_t *rows, const float *grad, int64_t n, int64_t cols, const float *lr_table,
+                  int64_t n_lr, float b1, float b2, float eps, float l2)
 {
     const float one_m_b1 = 1.0f - b1, one_m_b2 = 1.0f - b2;
+    for (int64_t i = 0; i < n; ++i)
+        if (rows[i] < 0 || rows[i] >= n_rows || (int64_t)steps[rows[i]] + 1 >= n_lr)
+            return -1 - i;
     for (int64_t i = 0; i < n; ++i) {
         const int64_t r = rows[i];
         const int32_t t = ++steps[r];
@@ -65,4 +72,5 @@ void adam_rows(float *param, float *exp_avg, float *exp_avg_sq, int32_t *steps, 
             p[c] = p[c] - (m[c] * lr_t) / (sqrtf(v[c]) + eps);
         }
     }
+    return 0;
 }

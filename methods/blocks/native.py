@@ -82,8 +82,8 @@ def library():
                 p, i64, f32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float
                 lib.grid_row_gradients.restype = i64
                 lib.grid_row_gradients.argtypes = [p, p, i64, i64, p, i64, p, p, i64, p, p]
-                lib.adam_rows.restype = None
-                lib.adam_rows.argtypes = [p, p, p, p, p, p, i64, i64, p, f32, f32, f32, f32]
+                lib.adam_rows.restype = i64
+                lib.adam_rows.argtypes = [p, p, p, p, i64, p, p, i64, i64, p, i64, f32, f32, f32, f32]
                 _LIB = lib
             except Exception as exc:  # noqa: BLE001 -- any failure means: use the PyTorch path
                 _LIB, _WHY = False, f"{type(exc).__name__}: {exc}"
@@ -120,6 +120,11 @@ def row_gradients(index, weight, grad, corners: int, n_rows: int, scratch, mark)
     values = torch.empty(cap, cols, dtype=torch.float32)
     n = library().grid_row_gradients(_ptr(index), _ptr(weight), k, corners, _ptr(grad), cols, _ptr(scratch),
                                      _ptr(mark), n_rows, _ptr(rows), _ptr(values))
+    if n < 0:
+        scratch.zero_()
+        mark.zero_()
+        raise IndexError(f"grid_row_gradients: corner {-1 - n} names row {int(index[-1 - n])}, outside the "
+                         f"table's {n_rows} rows")
     return rows[:n], values[:n]
 
 
@@ -132,5 +137,9 @@ def adam_rows(p, m, v, steps, rows, grad, lr_table, b1: float, b2: float, eps: f
     if rows.numel() == 0:
         return
     rows, grad = rows.to(torch.int64).contiguous(), grad.reshape(rows.numel(), -1).contiguous()
-    library().adam_rows(_ptr(p), _ptr(m), _ptr(v), _ptr(steps), _ptr(rows), _ptr(grad), rows.numel(),
-                        grad.shape[1], _ptr(lr_table), b1, b2, eps, l2)
+    assert m.shape == v.shape == p.shape and steps.numel() == p.shape[0] and lr_table.is_contiguous()
+    err = library().adam_rows(_ptr(p), _ptr(m), _ptr(v), _ptr(steps), p.shape[0], _ptr(rows), _ptr(grad),
+                              rows.numel(), grad.shape[1], _ptr(lr_table), lr_table.numel(), b1, b2, eps, l2)
+    if err < 0:
+        raise IndexError(f"adam_rows: row {int(rows[-1 - err])} is outside the table's {p.shape[0]} rows "
+                         f"or past the learning-rate table ({lr_table.numel()} steps)")
