@@ -290,6 +290,23 @@ def test_targets_on_the_drawn_subset_equal_the_whole_pass_rewrite():
     assert torch.allclose(F, whole[rows], rtol=1e-5, atol=1e-7)
 
 
+def test_an_update_flushes_dr_jits_cache_only_for_large_records(monkeypatch):
+    """A training update hands Dr.Jit's freed blocks back only when the records it released reach
+    FLUSH_ABOVE_BYTES (a small pass would re-fault every page of the next one)."""
+    import drjit as dr
+    from methods.blocks.torch_guide import RecordTensors
+    s, t, g = trained(passes=1)
+    flushes = []
+    monkeypatch.setattr(dr, "flush_malloc_cache", lambda: flushes.append(1))
+    records = t.render_pass(4, 910, collect=True).records
+    g.update(records)
+    assert flushes == []                                   # a 24x24 pass: far below 1 GiB
+    records = t.render_pass(4, 911, collect=True).records
+    monkeypatch.setattr(RecordTensors, "FLUSH_ABOVE_BYTES", records.nbytes())
+    g.update(records)
+    assert flushes == [1]
+
+
 def test_ema_weights_are_the_ones_used_for_guiding():
     s, t, g = trained()
     p, n, wi = queries(64, seed=5)

@@ -75,9 +75,9 @@ class _GridInterpolate(torch.autograd.Function):
         # table's rows (past that most rows are touched and its dense gradient is as cheap)
         if tables is not None:
             from methods.blocks import training
-            if (training.native_row_gradients(tables, index, grad_outs)
-                    or index.numel() <= ROW_SPARSE_UP_TO * ctx.n_rows):
-                training.row_gradients_to_tables(tables, index, weight, grad_outs)
+            native = training.native_row_gradients(tables, index, grad_outs)
+            if native or index.numel() <= ROW_SPARSE_UP_TO * ctx.n_rows:
+                training.row_gradients_to_tables(tables, index, weight, grad_outs, native_ok=native)
                 return (None, None, None) + (None,) * len(grad_outs)
         grads = []
         for g in grad_outs:

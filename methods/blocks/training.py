@@ -37,22 +37,23 @@ def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) ->
     rows = mark.nonzero().squeeze(1)
     slot = torch.empty(n_rows, dtype=torch.int32, device=p.device)
     slot[rows] = torch.arange(rows.numel(), dtype=torch.int32, device=p.device)
-    values = _scatter_add_rows(rows.numel(), slot[index], src)
+    p._row_grad = _without_zero_rows(rows, _scatter_add_rows(rows.numel(), slot[index], src))
+
+
+def _without_zero_rows(rows, values):
+    """Rows whose summed gradient is exactly zero left out, as the dense masked update skips them."""
     nonzero = values.ne(0).any(dim=1)
     if not bool(nonzero.all()):
         rows, values = rows[nonzero], values[nonzero]
-    p._row_grad = (rows, values)
+    return rows, values.contiguous()
 
 
 def _give_row_gradient(p: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> None:
     """Set (or merge into) ``p``'s row gradient from already reduced, ascending ``rows``."""
     if row_gradient(p) is not None:
         add_row_gradient(p, rows, values)
-        return
-    nonzero = values.ne(0).any(dim=1)
-    if not bool(nonzero.all()):
-        rows, values = rows[nonzero], values[nonzero]
-    p._row_grad = (rows, values.contiguous())
+    else:
+        p._row_grad = _without_zero_rows(rows, values)
 
 
 def native_row_gradients(tables, index: torch.Tensor, grad_outs) -> bool:
@@ -63,12 +64,13 @@ def native_row_gradients(tables, index: torch.Tensor, grad_outs) -> bool:
             and all(t.dtype == torch.float32 and g.dtype == torch.float32 for t, g in zip(tables, grad_outs)))
 
 
-def row_gradients_to_tables(tables, index: torch.Tensor, weight: torch.Tensor, grad_outs) -> None:
+def row_gradients_to_tables(tables, index: torch.Tensor, weight: torch.Tensor, grad_outs, native_ok=None) -> None:
     """The backward of tables sharing one grid lookup (``index``, ``weight`` (B, L, corners), one
     ``grad_outs[t]`` (B, L, F_t) per table): each table gets its touched rows and their sums
     sum_c weight * grad_out. Float32 CPU tables: one pass of the C kernel for all of them (it keeps a
-    zeroed (rows, sum F_t) scratch table on the first one); otherwise :func:`add_row_gradient` per table."""
-    if native_row_gradients(tables, index, grad_outs):
+    zeroed (rows, sum F_t) scratch table on the first one); otherwise :func:`add_row_gradient` per table.
+    ``native_ok``: :func:`native_row_gradients` if the caller already asked it."""
+    if native_row_gradients(tables, index, grad_outs) if native_ok is None else native_ok:
         from methods.blocks import native
         b, levels, corners = index.shape
         cols = sum(g.shape[-1] for g in grad_outs)
