@@ -141,10 +141,15 @@ class TimeBudget:
     powers of two (down to 1 spp) to fill the remainder. The prediction for a pass of ``s`` spp is a
     least-squares fit ``a + b*s`` (a, b >= 0) over the phase's last passes, proportional to ``s``
     while they all had one size. The first pass of a phase, with nothing measured yet, is a 1-spp
-    probe. When not even a 1-spp pass fits, one is still run if more than half of it fits (the cell
-    then ends at most half a 1-spp pass away from the target, on either side); otherwise the phase
-    ends. Costs are wall seconds of whole passes, guide updates included, so the same rule holds for
-    every method whatever its split between tracing and learning.
+    probe, and no pass is more than twice the largest one measured in its phase (the sizes ramp up
+    1, 2, 4, ...): a guide's cost is not linear in spp (a neural guide's small passes are its fixed
+    costs, its optimizer steps start once a pass has records enough for a batch), so a line through
+    1- and 2-spp passes can underestimate a 16-spp pass several times over, and one such pass took a
+    DF cell's training to 75 % of a 10 s budget set for 30 %. When not even a 1-spp pass fits, one
+    is still run if more than half of it fits (the cell then ends at most half a 1-spp pass away from
+    the target, on either side); otherwise the phase ends. Costs are wall seconds of whole passes,
+    guide updates included, so the same rule holds for every method whatever its split between
+    tracing and learning.
     """
     WINDOW = 4  # passes a prediction looks back at: a guide's cost drifts as it grows (PPG's trees)
 
@@ -177,8 +182,9 @@ class TimeBudget:
             return None
         if not self.costs[training]:
             return 1  # probe
+        largest = max(c[0] for c in self.costs[training])
         for spp in reversed(self.sizes):
-            if self.predict(training, spp) <= left:
+            if spp <= 2 * largest and self.predict(training, spp) <= left:
                 return spp
         return 1 if self.predict(training, 1) < 2 * left else None
 

@@ -128,6 +128,45 @@ def test_time_budget_plan_ends_on_the_budget(train, render):
     assert max(s for _, s, _ in log) == 16
 
 
+def test_time_budget_never_extrapolates_past_twice_the_largest_pass():
+    """A neural guide's training pass costs its fixed part until a pass holds enough records for
+    optimizer steps, then grows steeply: the costs of one DF-L-NC cell of ``make reproduce`` (10 s,
+    30 % training) were 0.79 s at 1 spp, 0.81 s at 2 and 5.79 s at 16. A line through the first two
+    predicted ~1.1 s for 16 spp, which took the training share to 75 %. The sizes now ramp 1, 2, 4, ...
+    so each prediction is at most one doubling past what was measured."""
+    def train(s):
+        return 0.77 + 0.02 * s + 0.33 * max(s - 2, 0)   # 0.79 s at 1 spp, 0.81 at 2, 5.41 at 16
+
+    budget, fraction = 10.0, 0.3
+    plan = runner.TimeBudget(budget, fraction, trains=True, spp_per_pass=16)
+    elapsed, log = _simulate(plan, train, lambda s: 0.05 * s)
+    trained = [(s, dt) for t, s, dt in log if t]
+    sizes = [s for s, _ in trained]
+    assert sizes[:2] == [1, 2] and all(b <= 2 * max(sizes[:i + 1]) for i, b in enumerate(sizes[1:])), trained
+    share = sum(dt for _, dt in trained) / elapsed
+    # a pass may still overrun the phase by what one doubling underestimates (here the 4-spp pass)
+    assert share <= fraction + 0.1, (share, log)
+    assert abs(elapsed - budget) <= 0.2, (elapsed, log)
+    # the earlier rule, the same costs: straight from 2 to 16 spp
+    old = runner.TimeBudget(budget, fraction, trains=True, spp_per_pass=16)
+    old.next_pass = lambda elapsed, training: _unramped_next_pass(old, elapsed, training)  # noqa: E731
+    _, old_log = _simulate(old, train, lambda s: 0.05 * s)
+    assert [s for t, s, _ in old_log if t][:3] == [1, 2, 16]
+
+
+def _unramped_next_pass(plan, elapsed, training):
+    """TimeBudget.next_pass without the doubling limit (the rule before it), for the test above."""
+    left = (plan.training_seconds if training else plan.seconds) - elapsed
+    if left <= 0:
+        return None
+    if not plan.costs[training]:
+        return 1
+    for spp in reversed(plan.sizes):
+        if plan.predict(training, spp) <= left:
+            return spp
+    return 1 if plan.predict(training, 1) < 2 * left else None
+
+
 def test_time_budget_without_training_and_with_odd_pass_size():
     plan = runner.TimeBudget(10.0, 0.3, trains=False, spp_per_pass=12)
     assert plan.sizes == [1, 2, 4, 8, 12]
