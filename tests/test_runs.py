@@ -135,7 +135,7 @@ def test_time_budget_never_extrapolates_past_twice_the_largest_pass():
     predicted ~1.1 s for 16 spp, which took the training share to 75 %. The sizes now ramp 1, 2, 4, ...
     so each prediction is at most one doubling past what was measured."""
     def train(s):
-        return 0.77 + 0.02 * s + 0.33 * max(s - 2, 0)   # 0.79 s at 1 spp, 0.81 at 2, 5.41 at 16
+        return 0.77 + 0.02 * s + 0.33 * max(s - 2, 0)   # 0.79 s at 1 spp, 0.81 at 2, 5.71 at 16
 
     budget, fraction = 10.0, 0.3
     plan = runner.TimeBudget(budget, fraction, trains=True, spp_per_pass=16)
@@ -147,24 +147,13 @@ def test_time_budget_never_extrapolates_past_twice_the_largest_pass():
     # a pass may still overrun the phase by what one doubling underestimates (here the 4-spp pass)
     assert share <= fraction + 0.1, (share, log)
     assert abs(elapsed - budget) <= 0.2, (elapsed, log)
-    # the earlier rule, the same costs: straight from 2 to 16 spp
-    old = runner.TimeBudget(budget, fraction, trains=True, spp_per_pass=16)
-    old.next_pass = lambda elapsed, training: _unramped_next_pass(old, elapsed, training)  # noqa: E731
-    _, old_log = _simulate(old, train, lambda s: 0.05 * s)
-    assert [s for t, s, _ in old_log if t][:3] == [1, 2, 16]
-
-
-def _unramped_next_pass(plan, elapsed, training):
-    """TimeBudget.next_pass without the doubling limit (the rule before it), for the test above."""
-    left = (plan.training_seconds if training else plan.seconds) - elapsed
-    if left <= 0:
-        return None
-    if not plan.costs[training]:
-        return 1
-    for spp in reversed(plan.sizes):
-        if plan.predict(training, spp) <= left:
-            return spp
-    return 1 if plan.predict(training, 1) < 2 * left else None
+    # what the cap prevents: after the 1- and 2-spp passes the line says 16 spp fits what is left
+    probe = runner.TimeBudget(budget, fraction, trains=True, spp_per_pass=16)
+    probe.record(True, 1, train(1))
+    probe.record(True, 2, train(2))
+    left = fraction * budget - train(1) - train(2)
+    assert probe.predict(True, 16) <= left < train(16)
+    assert probe.next_pass(train(1) + train(2), True) == 4
 
 
 def test_time_budget_without_training_and_with_odd_pass_size():
