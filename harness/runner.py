@@ -228,6 +228,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
     trains = guide.needs_training
     _reset_peak_rss()
     cell = _CellTally(pending_spp=list(exp.checkpoints_spp), pending_sec=list(exp.checkpoints_seconds))
+    kernels_before = kernel_cache_files()
     schedule = _Schedule(exp, timed_budget, trains)
     still_training = trains
     while True:
@@ -250,6 +251,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None) -> tuple[dict, lis
         _take_snapshots(exp, guide, cell, ref)
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
         _freeze(guide, cell)
+    cell.kernels_compiled = kernels_compiled_since(kernels_before)
     return _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
 
 
@@ -305,6 +307,7 @@ class _CellTally:
     pass_log: list = dataclasses.field(default_factory=list)  # [training?, spp, seconds] of every pass
     conv: list = dataclasses.field(default_factory=list)      # convergence rows
     memory: dict = dataclasses.field(default_factory=dict)    # per-phase peak RSS and guide MB
+    kernels_compiled: int | None = None     # kernels compiled during the passes (None: not known)
 
 
 def _freeze(guide, cell: _CellTally) -> None:
@@ -325,6 +328,39 @@ def _end_training_phase_memory(guide, cell: _CellTally) -> None:
     cell.memory["peak_rss_training_mb"] = _peak_rss_mb()
     cell.memory["guide_mb_training"] = _guide_mb(guide)
     _reset_peak_rss()
+
+
+def kernel_cache_dir() -> str | None:
+    """Dr.Jit's on-disk kernel cache (``DRJIT_CACHE_DIR``, else ``~/.drjit``), None if it has none."""
+    path = os.environ.get("DRJIT_CACHE_DIR") or (os.path.join(os.environ["HOME"], ".drjit")
+                                                  if os.environ.get("HOME") else None)
+    return path if path and os.path.isdir(path) else None
+
+
+def kernel_cache_files() -> set | None:
+    """Names of the kernels in Dr.Jit's disk cache (None without one). Dr.Jit writes a kernel there
+    when it compiles one, and only then (in-memory hits and loads from disk write nothing), so what
+    is new between two calls is what was compiled in between: a few milliseconds to list, so it
+    needs no Dr.Jit instrumentation that would run inside the timed passes."""
+    path = kernel_cache_dir()
+    if path is None:
+        return None
+    try:
+        return set(os.listdir(path))
+    except OSError:
+        return None
+
+
+def kernels_compiled_since(before: set | None) -> int | None:
+    """How many kernels were compiled since ``before`` (:func:`kernel_cache_files`); None if unknown.
+    A kernel compiled inside a cell's clock is time the method did not spend guiding (tens of
+    milliseconds to seconds each), which the warm-up exists to keep out; the runs table keeps the
+    count so a table can say where it failed. (Another process sharing the cache at the same time
+    would add its kernels: one sweep per cache directory.)"""
+    after = kernel_cache_files()
+    if before is None or after is None:
+        return None
+    return len(after - before)
 
 
 def _max_or_none(*values):
@@ -421,7 +457,7 @@ def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int
            "peak_rss_training_mb": peak_train, "peak_rss_render_mb": peak_render,
            "guide_mb_training": cell.memory.get("guide_mb_training"), "guide_mb_render": _guide_mb(guide),
            "n_nonfinite_samples": cell.n_bad, "records_dropped": json.dumps(cell.dropped), "method_seed": mseed,
-           "pass_log": json.dumps(cell.pass_log),
+           "kernels_compiled": cell.kernels_compiled, "pass_log": json.dumps(cell.pass_log),
            "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(),
                                                                           image_weights(guide, cell.groups, spp))]),
            "effective": json.dumps(tracer.effective(), sort_keys=True),
@@ -508,20 +544,31 @@ def warm_up_once(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budg
     return True
 
 
+def warm_up_training_sizes(spp_pass: int, timed_budget: bool) -> list:
+    """spp of the warm-up's training passes, in order. Kernels depend on the pass size (below 4 spp
+    the film block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp
+    one did not) and on the guide's state (a fresh guide, one whose optimizer has not started, a
+    trained one). A time budget's training phase runs 1, 2, 4, ... up to ``spp_pass`` on a fresh
+    guide, then full passes, and may end with smaller ones on the trained guide; so the warm-up runs
+    the sizes up on a fresh guide, as a cell does, and back down. (Largest first, as it once ran,
+    never met a fresh guide with a small pass, which is how every timed cell starts.)"""
+    if not timed_budget:
+        return [spp_pass]
+    up = pass_sizes(spp_pass)
+    return up + up[::-1][1:]
+
+
 def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> None:
     """Compile every kernel of the run, identically for every method, on an instance that is thrown
-    away: training passes, the freeze, render passes. A time budget plans passes of every size in
-    :func:`pass_sizes` (1, 2, 4, ... spp), and kernels differ by pass size (below 4 spp the film
-    block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp one did not),
-    so every one of those sizes is warmed up, largest first."""
-    sizes = pass_sizes(spp_pass)[::-1] if timed_budget else [spp_pass]
+    away: training passes (:func:`warm_up_training_sizes`), the freeze, render passes of every size a
+    budget can plan (:func:`pass_sizes`: 1, 2, 4, ... spp under a time budget)."""
     _, warm = _new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
     if warm.guide.needs_training:
-        for i, size in enumerate(sizes):
+        for i, size in enumerate(warm_up_training_sizes(spp_pass, timed_budget)):
             learn_from_pass(warm.guide, warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True,
                                                          moments=warm.guide.image_moments))
         freeze_guide(warm.guide)
-    for i, size in enumerate(sizes):
+    for i, size in enumerate(pass_sizes(spp_pass) if timed_budget else [spp_pass]):
         warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
 
 

@@ -249,6 +249,73 @@ def test_a_second_seed_reuses_the_warm_up_and_no_cell_needs_a_new_kernel(tmp_pat
     assert len(ran) == 2
 
 
+def test_the_warm_up_trains_up_from_a_fresh_guide_then_back_down(box, monkeypatch):
+    """Under a time budget a cell's training starts with a 1-spp pass on a fresh guide and ramps up,
+    and may end with small passes on a trained guide: the warm-up runs the sizes in both orders on
+    one fresh guide (it once ran them largest first, so a cell's first pass met a state the warm-up
+    had not compiled for). Under an spp budget every pass has the budget's size."""
+    from harness.tracer import TracerConfig
+    scene, _ = box
+    seen = []
+    real = runner.learn_from_pass
+    monkeypatch.setattr(runner, "learn_from_pass",
+                        lambda guide, res: (seen.append((id(guide), res.spp, guide.summary())), real(guide, res))[1])
+    runner._warm_up(scene, TracerConfig(), "ppg", {}, 4, True)
+    assert [spp for _, spp, _ in seen] == [1, 2, 4, 2, 1] and len({g for g, _, _ in seen}) == 1
+    _, tracer = runner._new_tracer(scene, TracerConfig(), "ppg", {}, runner.method_seed(runner.WARMUP_SEED))
+    assert seen[0][2] == tracer.guide.summary()  # the first pass met the guide as a cell's first pass does
+    seen.clear()
+    runner._warm_up(scene, TracerConfig(), "ppg", {}, 4, False)
+    assert [spp for _, spp, _ in seen] == [4]
+    assert runner.warm_up_training_sizes(16, True) == [1, 2, 4, 8, 16, 8, 4, 2, 1]
+    assert runner.warm_up_training_sizes(6, True) == [1, 2, 4, 6, 4, 2, 1]
+
+
+def test_kernels_compiled_inside_a_cell_are_counted_as_dr_jit_records_them(tmp_path, box, monkeypatch):
+    """``kernels_compiled`` in a cell's row is what Dr.Jit compiled during its passes (kernels new in
+    its disk cache): 0 for a warmed-up PT cell, and for a cell whose every pass also evaluates a
+    kernel never seen before (a fresh literal), one more per pass, as Dr.Jit's own kernel history
+    counts them."""
+    import drjit as dr
+    import mitsuba as mi
+    assert runner.kernel_cache_dir() is not None   # the test process has Dr.Jit's disk cache
+    scene, ref = box
+    exp = _exp(tmp_path, BASE)
+    spec = config.MethodSpec("pt", "pt", {})
+    runner.warm_up_once(scene, *_cell_warm_up_args(exp, spec))
+    row, _, _ = runner.run_cell(exp, scene, ref, spec, seed=1)
+    assert row["kernels_compiled"] == 0
+    rng = np.random.default_rng()
+    real = runner._new_tracer
+
+    def new_tracer(*args):
+        seed, tracer = real(*args)
+        render_pass = tracer.render_pass
+
+        def with_a_new_kernel(*a, **k):
+            x = mi.Float(dr.arange(mi.UInt32, 1000)) * float(rng.random() + 1.0)  # a literal: a new kernel
+            dr.eval(x)
+            return render_pass(*a, **k)
+        tracer.render_pass = with_a_new_kernel
+        return seed, tracer
+    monkeypatch.setattr(runner, "_new_tracer", new_tracer)
+    (row, _, _), _, compiled = _kernels(lambda: runner.run_cell(exp, scene, ref, spec, seed=2))
+    assert row["passes"] == 4 and row["kernels_compiled"] == compiled == 4
+
+
+def test_kernel_cache_counts_only_new_names(tmp_path, monkeypatch):
+    monkeypatch.setenv("DRJIT_CACHE_DIR", str(tmp_path))
+    (tmp_path / "a.llvm.v6.bin").write_bytes(b"")
+    before = runner.kernel_cache_files()
+    assert before == {"a.llvm.v6.bin"} and runner.kernels_compiled_since(before) == 0
+    (tmp_path / "a.llvm.v6.bin").unlink()          # evicted by Dr.Jit's size limit: not a compile
+    for name in ("b.llvm.v6.bin", "c.llvm.v6.bin"):
+        (tmp_path / name).write_bytes(b"")
+    assert runner.kernels_compiled_since(before) == 2 and runner.kernels_compiled_since(None) is None
+    monkeypatch.setenv("DRJIT_CACHE_DIR", str(tmp_path / "missing"))
+    assert runner.kernel_cache_files() is None and runner.kernels_compiled_since(before) is None
+
+
 def test_host_copies_and_record_merges_compile_no_kernel_per_width(box):
     """Copies of nested Dr.Jit arrays to NumPy/torch and the concatenation of record chunks take the
     width as a kernel parameter: after one width, another width compiles nothing. (A nested array
