@@ -544,31 +544,22 @@ def warm_up_once(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budg
     return True
 
 
-def warm_up_training_sizes(spp_pass: int, timed_budget: bool) -> list:
-    """spp of the warm-up's training passes, in order. Kernels depend on the pass size (below 4 spp
-    the film block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp
-    one did not) and on the guide's state (a fresh guide, one whose optimizer has not started, a
-    trained one). A time budget's training phase runs 1, 2, 4, ... up to ``spp_pass`` on a fresh
-    guide, then full passes, and may end with smaller ones on the trained guide; so the warm-up runs
-    the sizes up on a fresh guide, as a cell does, and back down. (Largest first, as it once ran,
-    never met a fresh guide with a small pass, which is how every timed cell starts.)"""
-    if not timed_budget:
-        return [spp_pass]
-    up = pass_sizes(spp_pass)
-    return up + up[::-1][1:]
-
-
 def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: bool) -> None:
     """Compile every kernel of the run, identically for every method, on an instance that is thrown
-    away: training passes (:func:`warm_up_training_sizes`), the freeze, render passes of every size a
-    budget can plan (:func:`pass_sizes`: 1, 2, 4, ... spp under a time budget)."""
+    away: training passes, the freeze, render passes. A time budget plans passes of every size in
+    :func:`pass_sizes` (1, 2, 4, ... spp), and kernels differ by pass size (below 4 spp the film
+    block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp one did not),
+    so every one of those sizes is warmed up, largest first. (Measured against the order a cell runs
+    them in, 1, 2, 4, ... up and back down: on an empty Dr.Jit cache, PPG on door, 6 s cells, that
+    order left 2-3 kernels per three cells to be compiled inside their clocks, largest first none.)"""
+    sizes = pass_sizes(spp_pass)[::-1] if timed_budget else [spp_pass]
     _, warm = _new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
     if warm.guide.needs_training:
-        for i, size in enumerate(warm_up_training_sizes(spp_pass, timed_budget)):
+        for i, size in enumerate(sizes):
             learn_from_pass(warm.guide, warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True,
                                                          moments=warm.guide.image_moments))
         freeze_guide(warm.guide)
-    for i, size in enumerate(pass_sizes(spp_pass) if timed_budget else [spp_pass]):
+    for i, size in enumerate(sizes):
         warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
 
 

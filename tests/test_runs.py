@@ -249,28 +249,6 @@ def test_a_second_seed_reuses_the_warm_up_and_no_cell_needs_a_new_kernel(tmp_pat
     assert len(ran) == 2
 
 
-def test_the_warm_up_trains_up_from_a_fresh_guide_then_back_down(box, monkeypatch):
-    """Under a time budget a cell's training starts with a 1-spp pass on a fresh guide and ramps up,
-    and may end with small passes on a trained guide: the warm-up runs the sizes in both orders on
-    one fresh guide (it once ran them largest first, so a cell's first pass met a state the warm-up
-    had not compiled for). Under an spp budget every pass has the budget's size."""
-    from harness.tracer import TracerConfig
-    scene, _ = box
-    seen = []
-    real = runner.learn_from_pass
-    monkeypatch.setattr(runner, "learn_from_pass",
-                        lambda guide, res: (seen.append((id(guide), res.spp, guide.summary())), real(guide, res))[1])
-    runner._warm_up(scene, TracerConfig(), "ppg", {}, 4, True)
-    assert [spp for _, spp, _ in seen] == [1, 2, 4, 2, 1] and len({g for g, _, _ in seen}) == 1
-    _, tracer = runner._new_tracer(scene, TracerConfig(), "ppg", {}, runner.method_seed(runner.WARMUP_SEED))
-    assert seen[0][2] == tracer.guide.summary()  # the first pass met the guide as a cell's first pass does
-    seen.clear()
-    runner._warm_up(scene, TracerConfig(), "ppg", {}, 4, False)
-    assert [spp for _, spp, _ in seen] == [4]
-    assert runner.warm_up_training_sizes(16, True) == [1, 2, 4, 8, 16, 8, 4, 2, 1]
-    assert runner.warm_up_training_sizes(6, True) == [1, 2, 4, 6, 4, 2, 1]
-
-
 def test_kernels_compiled_inside_a_cell_are_counted_as_dr_jit_records_them(tmp_path, box, monkeypatch):
     """``kernels_compiled`` in a cell's row is what Dr.Jit compiled during its passes (kernels new in
     its disk cache): 0 for a warmed-up PT cell, and for a cell whose every pass also evaluates a
