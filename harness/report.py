@@ -18,7 +18,7 @@ Marks, each explained by a footnote under the table (LaTeX: as ``%`` comments af
   anything.
 * ``¶`` (on the scene) the reference floor is above 10 % of the scene's best mean relMSE.
 
-Under a table, where any run has them: the kernels Dr.Jit compiled inside the runs' clocks
+Under a table, where any run has them: the kernels Dr.Jit compiled during the runs' passes
 (``kernels_compiled``), per cell: compiling is time no method should be charged for, and the
 warm-up exists to keep it out. Under every table: the reference floor of each scene (with its spp) and the line "measured on
 <device>, variant <variant>, commit <commit>" (distinct values joined by " + "); for time budgets it
@@ -120,8 +120,8 @@ def summarize(runs):
                     "n_nan_pixels": int(g["n_nan_pixels"].sum()), "n_inf_pixels": int(g["n_inf_pixels"].sum()),
                     "n_nonfinite_samples": n_nonfinite_samples, "n_records_dropped": int(sum(dropped.values())),
                     "records_dropped": json.dumps(dropped), "lost_samples": bool(n_nonfinite_samples or dropped),
-                    # kernels Dr.Jit compiled inside the runs' clocks (NaN: runs that predate the count)
-                    "kernels_compiled": (float(_column(g, "kernels_compiled", float("nan")).sum(min_count=1))),
+                    # kernels Dr.Jit compiled during the runs' passes (NaN: runs that predate the count)
+                    "kernels_compiled": float(_column(g, "kernels_compiled", float("nan")).sum(min_count=1)),
                     "ref_floor": floor, "ref_spp": _mean_or_nan(_column(g, "ref_spp", float("nan"))),
                     "near_floor": bool(floor == floor and agg["mean"] <= FLOOR_FACTOR * floor)})
     df = pd.DataFrame(out)
@@ -239,7 +239,7 @@ def _footnotes(summary, floors, scenes, definition, runs) -> list:
                        + "; ".join(_lost_text(r) for r in lost.itertuples())])
     compiled = summary[summary.kernels_compiled.fillna(0) > 0]
     if len(compiled):
-        blocks.append(["Kernels compiled inside the runs' clocks (summed over runs; time the warm-up should "
+        blocks.append(["Kernels compiled during the runs' passes (summed over runs; time the warm-up should "
                        "have kept out of the budget): " + "; ".join(
                            f"{r.scene}/{r.method}: {int(r.kernels_compiled)}" for r in compiled.itertuples())])
     near = summary[summary.near_floor]

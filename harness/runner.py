@@ -340,8 +340,8 @@ def kernel_cache_dir() -> str | None:
 def kernel_cache_files() -> set | None:
     """Names of the kernels in Dr.Jit's disk cache (None without one). Dr.Jit writes a kernel there
     when it compiles one, and only then (in-memory hits and loads from disk write nothing), so what
-    is new between two calls is what was compiled in between: a few milliseconds to list, so it
-    needs no Dr.Jit instrumentation that would run inside the timed passes."""
+    is new between two calls is what was compiled in between. Listing takes ~4 ms (9,350 kernels
+    here) and runs outside the clock: no Dr.Jit instrumentation inside the timed passes."""
     path = kernel_cache_dir()
     if path is None:
         return None
@@ -353,10 +353,12 @@ def kernel_cache_files() -> set | None:
 
 def kernels_compiled_since(before: set | None) -> int | None:
     """How many kernels were compiled since ``before`` (:func:`kernel_cache_files`); None if unknown.
-    A kernel compiled inside a cell's clock is time the method did not spend guiding (tens of
-    milliseconds to seconds each), which the warm-up exists to keep out; the runs table keeps the
-    count so a table can say where it failed. (Another process sharing the cache at the same time
-    would add its kernels: one sweep per cache directory.)"""
+    A kernel compiled during a cell's passes is time the method did not spend guiding (two of them
+    made a PPG cell's 0.04 s first pass take 0.7-0.8 s on this 2-core CPU), which the warm-up exists
+    to keep out; the runs table keeps the count so a table can say where it failed. The window is
+    the cell's first pass to its last, so the snapshots between passes (outside the clock, NumPy)
+    are in it too. (Another process sharing the cache at the same time would add its kernels: one
+    sweep per cache directory.)"""
     after = kernel_cache_files()
     if before is None or after is None:
         return None
@@ -551,7 +553,8 @@ def _warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: 
     block is not coalesced; a 2-spp training pass compiled two wavefront kernels a 1-spp one did not),
     so every one of those sizes is warmed up, largest first. (Measured against the order a cell runs
     them in, 1, 2, 4, ... up and back down: on an empty Dr.Jit cache, PPG on door, 6 s cells, that
-    order left 2-3 kernels per three cells to be compiled inside their clocks, largest first none.)"""
+    order left 2-3 kernels per three cells to be compiled during their passes, first passes of
+    0.7-0.8 s against 0.04 s; largest first left none.)"""
     sizes = pass_sizes(spp_pass)[::-1] if timed_budget else [spp_pass]
     _, warm = _new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
     if warm.guide.needs_training:

@@ -176,7 +176,7 @@ def test_title_is_the_folders_experiment_not_a_reused_cells(tmp_path):
 
 
 def test_kernels_compiled_inside_the_clock_are_reported_per_cell(tmp_path):
-    """A cell whose runs compiled kernels inside their clocks says how many under the table; a cell
+    """A cell whose runs compiled kernels during their passes says how many under the table; a cell
     that compiled none, or whose runs predate the count, says nothing."""
     rows = ([_row("door", "pt", s, 0.02, kernels_compiled=0) for s in (0, 1)]
             + [_row("door", "ppg", s, 0.01, kernels_compiled=k) for s, k in ((0, 3), (1, 2))]
@@ -186,5 +186,5 @@ def test_kernels_compiled_inside_the_clock_are_reported_per_cell(tmp_path):
     assert summary.loc["pt", "kernels_compiled"] == 0 and summary.loc["ppg", "kernels_compiled"] == 5
     assert np.isnan(summary.loc["vapg", "kernels_compiled"])
     md = open(report.write_report(folder)["table_md"]).read()
-    line = next(line for line in md.splitlines() if line.startswith("Kernels compiled inside"))
+    line = next(line for line in md.splitlines() if line.startswith("Kernels compiled during"))
     assert line.endswith(": door/ppg: 5")
