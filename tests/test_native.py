@@ -138,14 +138,26 @@ def test_adam_on_rows_equals_the_reference(l2, monkeypatch):
 
 
 def test_df_train_steps_with_the_kernels_follow_the_reference(monkeypatch):
-    """Five DF steps from the same start on the same batches: the same loss trajectory and weights to
-    float32 rounding (the kernels change the order of nothing but the row update's arithmetic)."""
+    """Five DF steps from the same start on the same batches, kernels on and off: the same loss
+    trajectory, the same pdf from the rendering (EMA) network, and weights that agree as tensors.
+
+    Weights are not compared element by element: Adam moves every element by about lr per step whatever
+    the size of its gradient, so a grid entry near 1e-5 whose gradient is at rounding level gets a step
+    whose sign is decided by summation order (kernels or PyTorch, AVX2 or AVX-512 code paths). On an
+    AMD EPYC (AVX2) such elements differed by 5e-5 after five steps while every tensor agreed to 6e-6 of
+    its norm and the pdfs to 6e-7. The bounds (1e-4) hold 15-100x above those values and far below what
+    a wrong step gives: a learning rate 1 % too large, or Adam's beta2 0.999 for 0.99, moved some tensor
+    by more than 0.1 of its norm in the same five steps."""
     def batch(gen, b=512):
         pos = torch.rand(b, 3, generator=gen)
         wi = torch.nn.functional.normalize(torch.randn(b, 3, generator=gen), dim=1)
         u, v = torch.rand(b, generator=gen), torch.rand(b, generator=gen)
         return dict(pos=pos, wi=wi, aux=torch.rand(b, 3, generator=gen), u=u, v=v, u_cond=u,
                     F=torch.rand(b, generator=gen), p=torch.full((b,), 0.25))
+    probe = torch.Generator().manual_seed(9)
+    n = 4096
+    pos, aux = torch.rand(n, 3, generator=probe), torch.rand(n, 3, generator=probe)
+    wi, wo = (torch.nn.functional.normalize(torch.randn(n, 3, generator=probe), dim=1) for _ in range(2))
     runs = []
     for use_native in (True, False):
         torch.manual_seed(7)
@@ -155,12 +167,15 @@ def test_df_train_steps_with_the_kernels_follow_the_reference(monkeypatch):
             if not use_native:
                 m.setattr(native, "usable", lambda *tensors: False)
             losses = [tr.step(batch(gen))["loss"] for _ in range(5)]
-        runs.append((losses, [p.detach().clone() for p in tr.net.parameters()],
+        with torch.no_grad():
+            pdf = df_core.guide_pdf(tr.guide, pos, wi, aux, wo, "linear")
+        runs.append((losses, pdf, [p.detach().clone() for p in tr.net.parameters()],
                      [p.detach().clone() for p in tr.guide.parameters()]))
-    (l_fast, w_fast, e_fast), (l_ref, w_ref, e_ref) = runs
+    (l_fast, pdf_fast, w_fast, e_fast), (l_ref, pdf_ref, w_ref, e_ref) = runs
     assert l_fast == pytest.approx(l_ref, rel=1e-4)
+    assert float(((pdf_fast - pdf_ref).abs() / pdf_ref).max()) < 1e-4
     for a, b in zip(w_fast + e_fast, w_ref + e_ref):
-        assert torch.allclose(a, b, rtol=1e-3, atol=1e-6)
+        assert float((a - b).norm() / b.norm()) < 1e-4
 
 
 def test_rows_outside_the_table_raise_and_change_nothing():
