@@ -528,7 +528,10 @@ class Tracer:
         bad = guided & ~(dr.isfinite(g.alpha) & dr.isfinite(g.pdf_wo) & dr.isfinite(g.pdf_bsdf)
                          & dr.isfinite(g.pdf_nee) & _finite(g.wo))
         g.pdf_wo, g.pdf_bsdf, g.pdf_nee = (dr.select(dr.isfinite(x), x, 0.0) for x in (g.pdf_wo, g.pdf_bsdf, g.pdf_nee))
-        alpha = dr.select(guided & dr.isfinite(g.alpha), dr.clip(g.alpha, 0.0, 1.0), 1.0)
+        # Any unusable answer (not only a bad alpha) sends the lane to BSDF sampling: a zeroed guide pdf
+        # under an alpha below 1 would weight the sample f / (alpha p_bsdf), biased high on the very
+        # lanes counted as bad. With alpha = 1 the guide's terms carry weight 0 in every mixture pdf.
+        alpha = dr.select(guided & ~bad, dr.clip(g.alpha, 0.0, 1.0), 1.0)
         return g, alpha, bad
 
     def _nee_contribution(self, s, light, draw, step):

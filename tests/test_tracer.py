@@ -177,6 +177,19 @@ def test_nonfinite_guide_pdfs_are_counted_and_never_reach_the_image():
     assert res.stats["n_nonfinite"] > 0
 
 
+@pytest.mark.parametrize("nee", [False, True])
+def test_lanes_with_nonfinite_guide_pdfs_fall_back_to_bsdf_sampling_unbiased(nee):
+    """A guide answering NaN pdfs on a quarter of its lanes: those lanes sample the BSDF alone (alpha = 1),
+    so the image stays an unbiased estimate. Keeping the guide's alpha of 0.3 on them with the pdfs
+    zeroed weighted their samples f / (0.3 p_bsdf), about 3x too bright on a quarter of the lanes."""
+    s = scene("cornell-glossy")
+    cfg = TracerConfig(nee=nee, russian_roulette=True, rr_depth=3)
+    t = Tracer(s, cfg, LobeGuide(alpha=0.3, nan_every=4))
+    assert t.render_pass(4, 99).stats["n_nonfinite"] > 0
+    r = assert_unbiased(passes(t, 32, 32), native_passes("cornell-glossy"), label=f"NaN guide lanes nee={nee}")
+    assert np.all(np.abs(r["z_mean"]) < 3), r["z_mean"]
+
+
 def test_same_seed_same_image_and_loop_stops_when_all_lanes_die():
     s = scene("cornell-box")
     t = Tracer(s, TracerConfig(max_scattering_events=-1, russian_roulette=True, execution="wavefront"))
