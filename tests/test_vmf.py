@@ -172,3 +172,78 @@ def test_raw_outputs_map_to_npm_parameters_with_a_straight_through_clamp():
     assert float(kappa[0, 0].detach()) == pytest.approx(math.exp(15.0))   # the value is clamped ...
     kappa[0, 0].backward()
     assert float(raw.grad[0, 1]) == pytest.approx(math.exp(15.0))  # ... the gradient is not zeroed
+
+
+# ---- float32 at large κ: NPM's κ reaches exp(15) = 3.3e6 -----------------------------------------------
+LARGE_KAPPAS = [1e2, 1e4, 1e6, math.exp(15.0)]
+
+
+def _float32_lobes(n, gen):
+    """n lobe axes built in float32 from two angles, as NPM's output layer builds them (|μ|² − 1 is a
+    few 1e-8, not 0), and the same axes normalised in float64 for the reference."""
+    raw = torch.randn(n, 4, generator=gen)
+    _, mu32, _ = vmf.mixture_from_raw(raw)
+    mu32 = mu32[:, 0]
+    mu64 = mu32.double() / torch.linalg.vector_norm(mu32.double(), dim=1, keepdim=True)
+    return mu32, mu64
+
+
+def _local_grid(mu64, kappa, n_s=4000, n_phi=48):
+    """Directions around each float64 axis on a (s = 1 − cos θ, φ) grid covering κs <= 40 (the rest of
+    the lobe holds e^-40), as float64 (n_lobes, n_s, n_phi, 3), and the s values (dω = ds dφ)."""
+    s = torch.linspace(0.0, 40.0 / kappa, n_s, dtype=torch.float64)
+    phi = (torch.arange(n_phi, dtype=torch.float64) + 0.5) * (2 * math.pi / n_phi)
+    cos, sin = 1.0 - s, torch.sqrt(s * (2.0 - s))
+    s_ax, t_ax = vmf._frame(mu64)
+    local = [sin[:, None] * torch.cos(phi)[None], sin[:, None] * torch.sin(phi)[None], cos[:, None].expand(-1, n_phi)]
+    wo = (local[0][None, ..., None] * s_ax[:, None, None] + local[1][None, ..., None] * t_ax[:, None, None]
+          + local[2][None, ..., None] * mu64[:, None, None])
+    return wo, s
+
+
+@pytest.mark.parametrize("kappa", LARGE_KAPPAS)
+def test_float32_lobe_integrates_to_one_up_to_the_kappa_clamp(kappa):
+    """∫ vMF dω = 1 for the float32 pdf (torch block and Dr.Jit twin) at κ up to exp(15), lobe axes
+    built from angles in float32, integrated in float64 on a fine local grid at float32 directions.
+    Written as κ(μ·ω − 1), the float32 exponent put an error of about κ·5e-8 on every log-pdf: these
+    lobes integrated to 0.962-1.058 at κ = 1e6 and 0.865-1.152 at 3.3e6; with −κ|μ − ω|²/2 all are
+    within 5e-5 of 1 (bound: 0.2 %)."""
+    from harness.backend import init
+    mi = init()
+    from methods.blocks import jit_nn
+    gen = torch.Generator().manual_seed(int(math.log(kappa) * 100))
+    mu32, mu64 = _float32_lobes(16, gen)
+    wo64, s = _local_grid(mu64, kappa)
+    n_lobes, n_s, n_phi, _ = wo64.shape
+    wo32 = wo64.float().reshape(-1, 3)
+    mu_rep = mu32[:, None, None, :].expand(n_lobes, n_s, n_phi, 3).reshape(-1, 1, 3)
+    k32 = torch.full((wo32.shape[0], 1), kappa, dtype=torch.float32)
+    q_torch = torch.exp(vmf.lobe_log_pdf(wo32, mu_rep, k32)[:, 0].double())
+    V = lambda x: mi.Vector3f(*(mi.Float(np.ascontiguousarray(x[:, i].numpy())) for i in range(3)))  # noqa: E731
+    log_jit = jit_nn.vmf_mixture_log_pdf(V(wo32), [mi.Float(np.ones(len(wo32), np.float32))], [V(mu_rep[:, 0])],
+                                         [mi.Float(k32[:, 0].numpy())])
+    q_jit = torch.from_numpy(np.exp(np.array(log_jit, dtype=np.float64)))
+    for q in (q_torch, q_jit):
+        q = q.reshape(n_lobes, n_s, n_phi).mean(dim=2) * 2 * math.pi   # φ: midpoint rule, exact for the lobe
+        integral = torch.trapezoid(q, s, dim=1)
+        assert torch.all((integral - 1).abs() < 2e-3), integral
+
+
+@pytest.mark.parametrize("kappa", LARGE_KAPPAS)
+def test_float32_pdf_at_its_samples_matches_float64(kappa):
+    """The float32 sampler's directions, their float32 pdf against the exact vMF in float64 at the same
+    directions: the ratio's mean within 0.2 % of 1 and no sample's log-pdf off by more than 0.01
+    (with the dot-form exponent: means 1.005 at κ = 1e6 and 1.045 at 3.3e6, log errors up to 0.24 and
+    0.78; with the difference form the log errors stay below 2e-6 at every κ)."""
+    gen = torch.Generator().manual_seed(int(math.log(kappa) * 10) + 5)
+    n = 1 << 16
+    mu32, mu64 = _float32_lobes(n, gen)
+    xi = torch.rand(2, n, generator=gen)
+    wo32 = vmf.sample_lobe(mu32, torch.full((n,), kappa), xi[0], xi[1])
+    log_q32 = vmf.lobe_log_pdf(wo32, mu32[:, None], torch.full((n, 1), kappa))[:, 0].double()
+    wo64 = wo32.double() / torch.linalg.vector_norm(wo32.double(), dim=1, keepdim=True)
+    k64 = torch.full((n, 1), kappa, dtype=torch.float64)
+    log_h64 = vmf.log_normalisation(k64[:, 0]) - 0.5 * kappa * ((mu64 - wo64) ** 2).sum(-1)
+    ratio = torch.exp(log_h64 - log_q32)
+    assert abs(float(ratio.mean()) - 1) < 2e-3, float(ratio.mean())
+    assert float((log_h64 - log_q32).abs().max()) < 1e-2

@@ -437,7 +437,8 @@ def vmf_mixture_log_pdf(wo, weights: list, mu: list, kappa: list):
     dr, _ = _mi()
     terms = []
     for w, m, k in zip(weights, mu, kappa):
-        exponent = dr.minimum(k * (dr.dot(m, wo) - 1.0), 0.0)
+        d = m - wo   # −κ|μ − ω|²/2, not κ(μ·ω − 1): float32-safe at large κ (``vmf.lobe_exponent``)
+        exponent = -0.5 * k * dr.squared_norm(d)
         lobe = vmf_log_normalisation(k) + dr.select(k < UNIFORM_KAPPA, 0.0, exponent)
         terms.append(dr.log(dr.maximum(w, 1e-38)) + lobe)
     top = terms[0]
@@ -514,8 +515,7 @@ def vmf_cosine_product(weights: list, mu: list, kappa: list, normal, wi, kappa_c
         near_antipodal = k < PRODUCT_UNIFORM_KAPPA
         m_p = dr.select(near_antipodal, m_a, m / dr.maximum(k, 1e-30))
         k = dr.select(near_antipodal, 0.0, k)
-        exponent = (dr.minimum(k_a * (dr.dot(m_p, m_a) - 1.0), 0.0)
-                    + dr.minimum(kappa_c * (dr.dot(m_p, n) - 1.0), 0.0))
+        exponent = -0.5 * (k_a * dr.squared_norm(m_p - m_a) + kappa_c * dr.squared_norm(m_p - n))
         out_mu.append(m_p)
         out_kappa.append(k)
         log_w.append(dr.log(dr.maximum(w, 1e-38)) + log_c(k_a) + log_c_b - log_c(k) + exponent)

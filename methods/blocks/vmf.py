@@ -4,7 +4,8 @@ any method that predicts lobes.
 
 * lobe: vMF(ω; μ, κ) = C(κ)·exp(κ(μ·ω − 1)), C(κ) = κ / (2π(1 − e^{−2κ})), evaluated in log form
   log C = log κ − log 2π − log(−expm1(−2κ)) (accurate down to tiny κ, where it tends to −log 4π); the
-  exponent is clamped to ≤ 0; below κ = 1e-5 the lobe is the uniform 1/(4π);
+  exponent as −κ|μ − ω|²/2, which float32 keeps accurate at large κ (``lobe_exponent``); below
+  κ = 1e-5 the lobe is the uniform 1/(4π);
 * mixture: log q(ω) = logsumexp_k(log w_k + log vMF_k(ω));
 * sampling: a lobe by its weight (one uniform against the cumulative weights, index clamped against
   round-off), then cos θ = 1 + log1p(ξ₁(e^{−2κ} − 1))/κ (clamped to [−1, 1]) and φ = 2πξ₂ around μ, a
@@ -36,10 +37,19 @@ def log_normalisation(kappa: torch.Tensor, uniform_below: float = UNIFORM_KAPPA)
     return torch.where(kappa < uniform_below, torch.full_like(value, -LOG_4PI), value)
 
 
+def lobe_exponent(wo: torch.Tensor, mu: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
+    """κ(μ·ω − 1), written −κ|μ − ω|²/2 (the same for unit vectors). In float32, μ built from two
+    angles has |μ|² − 1 of about 1e-7, and the dot form carries that as an absolute error into μ·ω − 1,
+    so κ multiplies it: at κ = 1e6 a log-pdf off by 0.1, which shifts a lobe's normalisation by 10 %.
+    The difference form is off by the vectors' length errors only relatively (and squared), so it holds
+    up to NPM's clamp κ = exp(15)."""
+    d = mu - wo[:, None, :]
+    return -0.5 * kappa * (d * d).sum(dim=-1)
+
+
 def lobe_log_pdf(wo: torch.Tensor, mu: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
     """log vMF(ω; μ, κ) for ω (B, 3) and lobes μ (B, K, 3), κ (B, K) -> (B, K)."""
-    cos = (mu * wo[:, None, :]).sum(dim=-1)
-    exponent = torch.clamp(kappa * (cos - 1.0), max=0.0)
+    exponent = lobe_exponent(wo, mu, kappa)
     return log_normalisation(kappa) + torch.where(kappa < UNIFORM_KAPPA, torch.zeros_like(exponent), exponent)
 
 
@@ -93,8 +103,8 @@ def product(mu_a, kappa_a, mu_b, kappa_b):
     mu = torch.where(near_antipodal[..., None], mu_a, m / kappa.clamp(min=1e-30)[..., None])
     kappa = torch.where(near_antipodal, torch.zeros_like(kappa), kappa)
     log_c = lambda k: log_normalisation(k, PRODUCT_UNIFORM_KAPPA)  # noqa: E731
-    exponent = (torch.clamp(kappa_a * ((mu * mu_a).sum(-1) - 1.0), max=0.0)
-                + torch.clamp(kappa_b * ((mu * mu_b).sum(-1) - 1.0), max=0.0))
+    # κ(μ'·μ − 1) in the float32-safe form of ``lobe_exponent``
+    exponent = -0.5 * (kappa_a * ((mu - mu_a) ** 2).sum(-1) + kappa_b * ((mu - mu_b) ** 2).sum(-1))
     return mu, kappa, log_c(kappa_a) + log_c(kappa_b) - log_c(kappa) + exponent
 
 
