@@ -40,8 +40,10 @@ def _box(res=8):
 
 # What the contract found and this change may not alter (results must stay identical): strict, so the
 # entry must go once the method is fixed.
-_DF_SATURATES = ("DF without cache: in this 60-step fit (Adam, lr 3e-2) its θ-logits saturate, so the softmax "
-                 "underflows to exactly 0 in float32 over part of the target: {}")
+_DF_SATURATES = ("DF without cache: in this 60-step fit (Adam, lr 3e-2) bins that fall below about 1e-5 are not "
+                 "pulled back: the loss's log(P + 1e-5) has gradient P / (P + 1e-5) with respect to log P, which "
+                 "vanishes there, and without the cache's smooth targets few records reach them; "
+                 "missed: {}")
 _DF_L_PHI = ("DF-L: in this 60-step fit its φ-logits saturate, so its bins fall below float32's smallest normal "
              "value (0 in Dr.Jit's kernels, subnormal in torch) over 0.16 % of the small light's mass (0.1 % allowed); "
              "the BSDF share of the mixture covers it when rendering")
