@@ -16,6 +16,7 @@ import time
 import drjit as dr
 import numpy as np
 
+from harness import roofline
 from harness.runner import freeze_guide, learn_from_pass, release_memory
 
 
@@ -211,7 +212,7 @@ def bench_neural(args) -> int:
     if not isinstance(guide, TorchGuide):
         raise UserError(f"bench neural: '{args.method}' is not a neural (PyTorch) guide")
     from harness.runner import _peak_rss_mb, _reset_peak_rss
-    table2 = guide.time_ops([2 ** k for k in range(14, 19)], args.repeats)
+    table2 = guide.time_ops(args.batches, args.repeats)
     scene, desc = scenes.load(args.scene, scale=getattr(args, "scale", 1.0))
     tcfg = TracerConfig(**({"max_paths": args.max_paths} if getattr(args, "max_paths", None) else {}))
     tracer = Tracer(scene, tcfg, guide)
@@ -221,9 +222,11 @@ def bench_neural(args) -> int:
     parts = {"raytrace": 0.0, "method_inference": 0.0, "method_training": 0.0, "cache_inference": 0.0,
              "cache_training": 0.0}
     record_bytes = 0
+    queries = {args.method: []}   # guided vertices per pass (a training pass records every one), bounces
     for i in range(args.train_passes):
         res = tracer.render_pass(args.spp, 100 + i, collect=True)
         record_bytes = max(record_bytes, res.records.nbytes())   # before the update, which may release them
+        queries[args.method].append((res.records.size, res.stats["bounces"]))
         t0 = time.perf_counter()
         learned = learn_from_pass(guide, res)
         dt = time.perf_counter() - t0
@@ -250,8 +253,11 @@ def bench_neural(args) -> int:
     for other in args.compare:
         t_other = Tracer(scene, tcfg, create_variant(other))
         if t_other.guide.needs_training:
+            queries[other] = []
             for i in range(args.train_passes):
-                learn_from_pass(t_other.guide, t_other.render_pass(args.spp, 100 + i, collect=True))
+                res_other = t_other.render_pass(args.spp, 100 + i, collect=True)
+                queries[other].append((res_other.records.size, res_other.stats["bounces"]))
+                learn_from_pass(t_other.guide, res_other)
             freeze_guide(t_other.guide)
         sides[other] = t_other
     sides["pt"] = Tracer(scene, tcfg)
@@ -266,12 +272,15 @@ def bench_neural(args) -> int:
         for name in ratios:
             ratios[name].append(times[name][-1] / times["pt"][-1])
     cost = {name: statistics.median(v) for name, v in ratios.items()}
+    roof = _roofline_rows(sides, queries, {name: statistics.median(v) for name, v in times.items()},
+                          tcfg.nee, args.repeats)
     result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
               "max_paths": tcfg.max_paths,
               "train_passes": args.train_passes, "inference_in_kernel": not (guide.host or guide.compact_queries), "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
               "device": prov.get("device"), "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
               "guiding_pass_seconds_median": {name: statistics.median(v) for name, v in times.items()},
-              "guiding_cost_vs_pt_median": cost, "stats": frozen}
+              "guiding_cost_vs_pt_median": cost, "stats": frozen, "roofline": roof,
+              "cpu_flags": sorted(roofline.cpu_flags() & roofline.SIMD_FLAGS)}
     print(f"{args.method} on {desc['name']} ({w}x{h}), {prov['variant']}, torch threads {result['torch_threads']}, "
           f"paths per chunk {tcfg.max_paths}")
     cols = [k for k in table2[0] if k != "batch"]
@@ -289,6 +298,26 @@ def bench_neural(args) -> int:
     seconds = result["guiding_pass_seconds_median"]
     print(f"guiding-only pass ({args.spp} spp, median of {args.rounds} interleaved rounds): PT {seconds['pt']:.3f} s; "
           + "; ".join(f"{name} {seconds[name]:.3f} s = {cost[name]:.2f}x PT" for name in cost))
+    print(f"Roofline of the guiding-only pass ({args.spp} spp; floor: PT's pass plus the counted work at the "
+          f"reference rates measured now; NEE {'on: every query counted with a light direction, an upper bound' if tcfg.nee else 'off'}):")
+    for line in roofline.markdown(roof):
+        print(line)
     if args.json:
         print(json.dumps(result))
     return 0
+
+
+def _roofline_rows(sides: dict, queries: dict, seconds: dict, nee: bool, repeats: int) -> list[dict]:
+    """The roofline of every timed guide that counts its work (``query_work``), from the guided
+    vertices its training passes recorded (mean per pass) and the median guiding-only pass times."""
+    rows = []
+    for name, tr in sides.items():
+        counter = getattr(tr.guide, "query_work", None)
+        work = counter(1.0 if nee else 0.0) if counter else None
+        if work is None or not queries.get(name):
+            continue
+        n = statistics.mean(q for q, _ in queries[name])
+        batch = int(min(max(n / statistics.mean(b for _, b in queries[name]), 2 ** 10), 2 ** 18))
+        rates = roofline.reference_rates(work, batch, repeats=max(repeats, 3))
+        rows.append(roofline.roofline_row(name, work, n, batch, seconds[name], seconds["pt"], rates))
+    return rows

@@ -81,6 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--spp", type=_positive("--spp"), default=4, help="spp per pass")
     bd.add_argument("--rounds", type=_positive("--rounds"), default=5)
     bd.add_argument("--repeats", type=_positive("--repeats"), default=3, help="calls per Table 2 timing")
+    bd.add_argument("--batches", type=_positive("--batches"), nargs="+", default=[2 ** k for k in range(14, 19)],
+                    help="Table 2's batch sizes (default 2^14 ... 2^18)")
     bd.add_argument("--scale", type=float, default=1.0, help="multiplies the scene's resolution (Table 4 at two sizes)")
     bd.add_argument("--max-paths", type=_positive("--max-paths"), default=None,
                     help="the tracer's paths per chunk (default: TracerConfig's)")
@@ -134,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("--out", default=None, help="thresholds file (default: the config's 'thresholds' sibling)")
     th.add_argument("--methods", nargs="+", default=None,
                     help="re-derive only these methods' thresholds and keep the file's other entries")
+    th.add_argument("--code-paths", nargs="+", default=None, metavar="PATH",
+                    help="the float code paths the seeds run under (default: all of harness/regress.py's "
+                         "CODE_PATHS: default native-off one-thread generic-isa)")
     return p
 
 
@@ -175,7 +180,8 @@ def main(argv=None) -> int:
             return _report(args.folder)
         if args.command == "thresholds":
             from harness import regress
-            path = regress.derive_thresholds(args.config, args.seeds, args.out, args.methods)
+            path = regress.derive_thresholds(args.config, args.seeds, args.out, args.methods,
+                                             tuple(args.code_paths or regress.CODE_PATHS))
             print(f"thresholds: {path}")
             return 0
     except UserError as exc:

@@ -68,6 +68,7 @@ import numpy as np
 
 from methods.blocks.sphere import SQUARE_TO_SOLID_ANGLE, dir_to_square_theta_torch
 from methods.blocks.batches import batch_plan, nrc_batch_plan
+from methods.blocks import work
 from methods.base import NEXT_VERTEX_FIELDS, ConfigError, GuideConfig, GuideVertex, UpdateResult, compress_lanes
 from methods.blocks.torch_guide import TorchGuide, tensor_bytes, training_bytes
 
@@ -306,6 +307,14 @@ class DistributionFactorization(TorchGuide):
 
     def modules(self) -> list:
         return [m for t in (self.trainer, self.nrc) if t is not None for m in (t.net, t.ema.module)]
+
+    def query_work(self, lit: float):
+        """θ-net once; φ-net at the direction used (the guide's sample or the BSDF's) and at the light's;
+        the θ and φ grids interleaved, one lookup for both."""
+        net = self.inference
+        layers = work.linear_layers(net.theta_mlp) + work.linear_layers(net.phi_mlp, 1.0 + lit)
+        gathers = () if net.theta_grid is None else (work.grid_gather(net.theta_grid, tables=2),)
+        return work.QueryWork(layers, gathers, "θ-net x1, φ-net x(1 + lit), θ|φ grid x1")
 
     def prepare(self, scene, analysis=None) -> None:
         super().prepare(scene, analysis)

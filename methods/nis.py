@@ -55,6 +55,7 @@ from typing import ClassVar
 import torch
 import torch.nn as nn
 
+from methods.blocks import work
 from methods.base import ConfigError, GuideConfig, GuideVertex, UpdateResult, compress_lanes
 from methods.blocks.batches import batch_plan
 from methods.blocks.encodings import one_blob_gaussian
@@ -644,6 +645,20 @@ class NeuralImportanceSampling(TorchGuide):
 
     def modules(self) -> list:
         return [m for m in (self.flow, self.selector) if m is not None]
+
+    def query_work(self, lit: float):
+        """Each coupling's first layer split: its context share (context one-blob -> width) once per
+        query, its x_a share (x_a's one-blob -> width) and the rest once per flow pass; a flow pass
+        (inverse) at the direction used and one (forward) at the light's; the selection network once."""
+        k, passes = self.config.blob_bins, 1.0 + lit
+        layers = []
+        for net in self.flow.nets:
+            width = net.first.out_features
+            layers += [work.Layer(net.first.in_features - k, width, 1.0), work.Layer(k, width, passes)]
+            layers += work.linear_layers(net, passes, skip=(net.first,))
+        if self.selector is not None:
+            layers += work.linear_layers(self.selector)
+        return work.QueryWork(tuple(layers), (), f"couplings x{self.config.layers}: context share x1, rest x(1 + lit)")
 
     def prepare(self, scene, analysis=None) -> None:
         super().prepare(scene, analysis)

@@ -62,6 +62,7 @@ import mitsuba as mi
 import torch
 import torch.nn as nn
 
+from methods.blocks import work
 from methods.base import ConfigError, GuideConfig, GuideVertex, UpdateResult
 from methods.blocks import vmf
 from methods.blocks.batches import batch_plan
@@ -272,6 +273,12 @@ class NeuralParametricMixtures(TorchGuide):
 
     def modules(self) -> list:
         return [m for m in (self.trainer.net, self.trainer.ema.module) if m is not None]
+
+    def query_work(self, lit: float):
+        """One network evaluation gives the mixture for every direction of the query (the vMF pdfs at
+        the sample, the BSDF's and the light's direction are elementwise, not counted)."""
+        net = self.inference
+        return work.QueryWork(work.linear_layers(net.mlp), (work.grid_gather(net.grid),), "MLP x1, grid x1")
 
     def prepare(self, scene, analysis=None) -> None:
         super().prepare(scene, analysis)

@@ -134,6 +134,12 @@ class TorchGuide(Guide):
         """Every torch module the guide holds (moved to the GPU under a CUDA variant)."""
         return []
 
+    def query_work(self, lit: float):
+        """The dense layers and table gathers one tracer query costs the rendering network, as a
+        ``methods.blocks.work.QueryWork``; ``lit`` is the share of queries with a light sample to
+        evaluate (0 without NEE). None where a guide does not count its work."""
+        return None
+
     # ---- render-time evaluation inside the tracer's Dr.Jit kernels (optional) ----------------------------
     def use_inference(self, choice: str) -> None:
         """``jit``: answer queries in Dr.Jit from an export of the weights (:meth:`build_jit`), on the
