@@ -1,16 +1,28 @@
 """CI regression on relMSE: a small fixed-seed config and a thresholds file per (scene, method).
 
-Thresholds are derived (``make thresholds``) from ``--seeds`` independent seeds that are *not* the CI
-config's seeds: threshold = max(mean + max(3·std, 0.25·mean), 1.5·max) of their relMSE (the max term:
-PPG's and VAPG's relMSE at the tiny CI budget is heavy-tailed, so a few seeds underestimate its spread).
-A CI run is deterministic for its fixed seeds on one backend, so the margin only has to absorb float
-differences between machines and legitimate small changes; a real regression (a biased estimator, a
-lost MIS weight) moves relMSE by far more. ``check`` fails naming the cell, its relMSE, the threshold
-and by how much it is over, and also fails on any non-finite pixel.
+A CI run is deterministic for its fixed seeds on one machine, but not across machines: float results
+differ in the last bits between CPUs (AVX2 or AVX-512 code paths in PyTorch and Dr.Jit, thread counts,
+the project's C kernels or PyTorch's reference), and a training run amplifies that into another guide.
+On an AMD EPYC (AVX2) the CI seed 0 of cornell-glossy/df-l-nc trained to relMSE 0.129 where the Intel
+AVX-512 machine the old thresholds came from gave a value under its 0.107. So a threshold has to cover
+the spread over seeds *and* over code paths, and that is how it is derived (``make thresholds``):
+
+* ``--seeds`` seeds disjoint from the CI config's (base seed 1000+) are run under every code path of
+  :data:`CODE_PATHS`: the default, the C kernels off, one thread, and the generic (non-vector) code paths
+  of PyTorch's kernels and MKL. Each changes the order of float operations as another CPU does; the last
+  one simulates, on any machine, a CPU whose vector units differ;
+* threshold = max(mean + max(3·std, 0.25·mean), 1.5·max) over all those values (the max term: PPG's,
+  VAPG's and the neural methods' relMSE at the tiny CI budget is heavy-tailed).
+
+A real regression (a biased estimator, a lost MIS weight) moves relMSE by far more than this margin.
+``check`` fails naming the cell, its relMSE, the threshold and by how much it is over, and also fails on
+any non-finite pixel.
 """
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 
 import numpy as np
 
@@ -20,6 +32,18 @@ from harness.backend import UserError
 MARGIN_STD = 3.0
 MARGIN_REL = 0.25
 MARGIN_MAX = 1.5
+THRESHOLD_SEED_BASE = 1000
+
+# Environments that change the order of float operations the way another machine does. Each is set
+# before the process starts (PyTorch and MKL read them at load time), so every path but the default
+# runs in a child process.
+CODE_PATHS = {
+    "default": {},
+    "native-off": {"PATHGUIDE_NATIVE": "0"},               # PyTorch's row updates instead of the C kernels
+    "one-thread": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},   # another split of the reductions
+    "generic-isa": {"ATEN_CPU_CAPABILITY": "default",       # PyTorch's non-vector kernels
+                    "MKL_ENABLE_INSTRUCTIONS": "SSE4_2", "ONEDNN_MAX_CPU_ISA": "SSE41"},
+}
 
 
 def thresholds_path(config_path: str) -> str:
@@ -27,36 +51,76 @@ def thresholds_path(config_path: str) -> str:
     return base + "-thresholds.yaml"
 
 
-def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None, only: list | None = None) -> str:
-    """Derive the thresholds file of ``config_path``. ``only``: re-derive just these methods (e.g. one
-    that landed) and keep every other entry of the existing file as it is."""
-    import yaml
+def threshold_experiment(config_path: str, seeds: int, only: list | None = None):
+    """The config with its threshold seeds (disjoint from the CI run's) and, with ``only``, just those
+    methods (labels); an unknown label is one clear error."""
     exp = config.load(config_path)
-    path = out or thresholds_path(config_path)
-    kept = {}
     if only:
         labels = {m.label for m in exp.methods}
         unknown = sorted(set(only) - labels)
         if unknown:
             raise UserError(f"--methods: {', '.join(unknown)} not in {config_path} (it has {', '.join(sorted(labels))})")
         exp.methods = [m for m in exp.methods if m.label in only]
+    exp.base_seed, exp.runs = THRESHOLD_SEED_BASE + exp.base_seed, seeds
+    exp.name = exp.name + "-thresholds"
+    return exp
+
+
+def run_threshold_seeds(config_path: str, seeds: int, out: str, only: list | None = None) -> str:
+    """Run the threshold seeds of ``config_path`` into ``out`` (resumable); returns the folder."""
+    return runner.run_experiment(threshold_experiment(config_path, seeds, only), out, quiet=True)
+
+
+def _run_code_path(name: str, config_path: str, seeds: int, out: str, only: list | None) -> str:
+    if not CODE_PATHS[name]:
+        return run_threshold_seeds(config_path, seeds, out, only)
+    env = dict(os.environ, **CODE_PATHS[name])
+    cmd = [sys.executable, "-m", "harness.regress", config_path, str(seeds), out] + list(only or [])
+    done = subprocess.run(cmd, env=env, cwd=config.ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise RuntimeError(f"threshold seeds under code path '{name}' failed: {last}")
+    return out
+
+
+def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None, only: list | None = None,
+                      code_paths: tuple = tuple(CODE_PATHS), work: str | None = None) -> str:
+    """Derive the thresholds file of ``config_path`` from ``seeds`` seeds under every code path.
+    ``only``: re-derive just these methods (e.g. one that landed) and keep every other entry of the
+    existing file as it is. The runs go to ``work``/<code path>/ (default results/<name>-thresholds/;
+    resumable)."""
+    import pandas as pd
+    import yaml
+    exp = threshold_experiment(config_path, seeds, only)   # checks ``only`` before anything runs
+    unknown = sorted(set(code_paths) - set(CODE_PATHS))
+    if unknown:
+        raise UserError(f"unknown code path(s) {', '.join(unknown)}; known: {', '.join(CODE_PATHS)}")
+    path = out or thresholds_path(config_path)
+    kept = {}
+    if only:
         kept = load_thresholds(path) if os.path.isfile(path) else {}
         kept = {scene: {m: v for m, v in cells.items() if m not in only} for scene, cells in kept.items()}
-    exp.base_seed, exp.runs = 1000 + exp.base_seed, seeds  # seeds disjoint from the CI run's
-    exp.name = exp.name + "-thresholds"
-    folder = runner.run_experiment(exp, quiet=True)
-    import pandas as pd
-    runs = pd.read_csv(os.path.join(folder, "runs.csv"))  # this run's cells only, not stale ones in the folder
+    base = work or os.path.join(config.ROOT, "results", exp.name)
+    frames = []
+    for name in code_paths:
+        folder = _run_code_path(name, config_path, seeds, os.path.join(base, name), only)
+        frames.append(pd.read_csv(os.path.join(folder, "runs.csv")).assign(code_path=name))
+    runs = pd.concat(frames, ignore_index=True)
     table = kept
     for (scene, method), g in runs.groupby(["scene", "method"]):
         v = g["relmse"].to_numpy(dtype=float)
         mean, std = float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0
+        # the code paths' own spread: per seed, the largest over the smallest relMSE among the paths
+        per_seed = g.groupby("seed")["relmse"].agg(["max", "min"])
         table.setdefault(scene, {})[method] = {
             "threshold": float(max(mean + max(MARGIN_STD * std, MARGIN_REL * mean), MARGIN_MAX * v.max())),
-            "mean": mean, "std": std,
-            "seeds": len(v)}
+            "mean": mean, "std": std, "max": float(v.max()),
+            "seeds": int(g["seed"].nunique()), "code_paths": int(g["code_path"].nunique()),
+            "code_path_spread": float((per_seed["max"] / per_seed["min"]).max())}
     header = (f"# relMSE thresholds for {os.path.basename(config_path)}: max(mean + max({MARGIN_STD}*std, "
-              f"{MARGIN_REL}*mean), {MARGIN_MAX}*max) over {seeds} seeds (base seed 1000+), regenerate with `make thresholds`\n")
+              f"{MARGIN_REL}*mean), {MARGIN_MAX}*max) over {seeds} seeds (base seed {THRESHOLD_SEED_BASE}+) "
+              f"x code paths {', '.join(code_paths)} (harness/regress.py); code_path_spread: the largest "
+              f"ratio of one seed's relMSE between code paths. Regenerate with `make thresholds`\n")
     runner.write_atomic(path, header + yaml.safe_dump(table, sort_keys=True))
     return path
 
@@ -84,3 +148,7 @@ def load_thresholds(path: str) -> dict:
         raise UserError(f"thresholds file {path} does not exist (run `make thresholds`)")
     with open(path) as fh:
         return yaml.safe_load(fh) or {}
+
+
+if __name__ == "__main__":   # a code path's child process: CONFIG SEEDS OUT [METHOD ...]
+    run_threshold_seeds(sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4:] or None)

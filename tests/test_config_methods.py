@@ -73,7 +73,7 @@ def test_thresholds_for_some_methods_keep_the_other_entries(tmp_path, monkeypatc
     (tmp_path / "tiny-thresholds.yaml").write_text(yaml.safe_dump(old))
     ran = {}
 
-    def fake_run(exp, quiet=False):
+    def fake_run(exp, out=None, quiet=False):
         ran["methods"] = [m.label for m in exp.methods]
         folder = tmp_path / "out"
         folder.mkdir(exist_ok=True)
@@ -82,10 +82,48 @@ def test_thresholds_for_some_methods_keep_the_other_entries(tmp_path, monkeypatc
         return str(folder)
 
     monkeypatch.setattr(runner, "run_experiment", fake_run)
-    path = regress.derive_thresholds(str(cfg), seeds=3, only=["ppg"])
+    path = regress.derive_thresholds(str(cfg), seeds=3, only=["ppg"], code_paths=("default",))
     new = yaml.safe_load(open(path))
     assert ran["methods"] == ["ppg"]
     assert new["furnace"]["pt"] == old["furnace"]["pt"] and new["door"] == old["door"]
     assert new["furnace"]["ppg"]["seeds"] == 3 and abs(new["furnace"]["ppg"]["mean"] - 0.2) < 1e-12
     with pytest.raises(UserError, match="nis"):
         regress.derive_thresholds(str(cfg), seeds=3, only=["nis"])
+
+
+def test_every_code_path_changes_what_it_claims_to():
+    """The code paths the thresholds cover really switch the float code: under 'generic-isa' PyTorch
+    dispatches its non-vector kernels (a reduction of a million floats sums to other last bits), under
+    'native-off' the C grid kernels are off, under 'one-thread' PyTorch runs one thread."""
+    import os
+    import subprocess
+    import sys
+    probe = ("import torch; from methods.blocks import native; torch.manual_seed(0); x = torch.randn(1000003); "
+             "print(torch.backends.cpu.get_cpu_capability(), torch.get_num_threads(), native.library() is not None, "
+             "repr(float(x.sum())))")
+    out = {}
+    for name, env in regress.CODE_PATHS.items():
+        done = subprocess.run([sys.executable, "-c", probe], env=dict(os.environ, **env), cwd=config.ROOT,
+                              capture_output=True, text=True, check=True)
+        out[name] = done.stdout.split()
+    assert out["generic-isa"][0] == "DEFAULT" != out["default"][0]
+    assert out["generic-isa"][3] != out["default"][3]
+    assert out["one-thread"][1] == "1"
+    assert out["native-off"][2] == "False" and out["default"][2] == "True"
+
+
+def test_thresholds_pool_the_seeds_of_every_code_path(tmp_path):
+    import os
+    """A non-default code path runs in a child process with its environment; the file pools its values
+    with the default's and records how many code paths and seeds each entry covers."""
+    import yaml
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(BASE.replace("furnace", "cornell-box") + "methods: [pt]\nruns: 1\n")
+    path = regress.derive_thresholds(str(cfg), seeds=2, code_paths=("default", "one-thread"),
+                                     out=str(tmp_path / "th.yaml"), work=str(tmp_path / "runs"))
+    assert sorted(os.listdir(tmp_path / "runs")) == ["default", "one-thread"]
+    entry = yaml.safe_load(open(path))["cornell-box"]["pt"]
+    assert entry["code_paths"] == 2 and entry["seeds"] == 2
+    assert entry["threshold"] >= 1.5 * entry["max"] > 0
+    with pytest.raises(UserError, match="unknown code path"):
+        regress.derive_thresholds(str(cfg), seeds=2, code_paths=("default", "avx9"))
