@@ -1,124 +1,196 @@
-# relMSE thresholds for ci.yaml: max(mean + max(3.0*std, 0.25*mean), 1.5*max) over 6 seeds (base seed 1000+), regenerate with `make thresholds`
+# relMSE thresholds for ci.yaml: max(mean + max(3.0*std, 0.25*mean), 1.5*max) over 6 seeds (base seed 1000+) x code paths default, native-off, one-thread, generic-isa (harness/regress.py); code_path_spread: the largest ratio of one seed's relMSE between code paths. Regenerate with `make thresholds`
 cornell-glossy:
   df-l:
-    mean: 0.05325905483751678
+    code_path_spread: 1.3381670864869166
+    code_paths: 4
+    max: 0.11008594486660157
+    mean: 0.057631644116373004
     seeds: 6
-    std: 0.011259802097282607
-    threshold: 0.09629165749276217
+    std: 0.020967224525509618
+    threshold: 0.16512891729990237
   df-l-nc:
-    mean: 0.04995069777842245
+    code_path_spread: 1.0002950763817806
+    code_paths: 4
+    max: 0.06400739192498195
+    mean: 0.050218097084112255
     seeds: 6
-    std: 0.015843081111347187
-    threshold: 0.10714685690965525
+    std: 0.012443437060943228
+    threshold: 0.09601108788747292
   df-n:
-    mean: 0.0527505573553596
+    code_path_spread: 1.20048678295096
+    code_paths: 4
+    max: 0.08805916880305105
+    mean: 0.055098529929469585
     seeds: 6
-    std: 0.01960151089130674
-    threshold: 0.11904249331975195
+    std: 0.02225638206483961
+    threshold: 0.13208875320457658
   nis:
-    mean: 0.05253814307069755
+    code_path_spread: 1.0000010872373681
+    code_paths: 4
+    max: 0.08109945383073287
+    mean: 0.052538196580689846
     seeds: 6
-    std: 0.02127299475021154
-    threshold: 0.12164858329308903
+    std: 0.019837218215542837
+    threshold: 0.12164918074609932
   npm:
-    mean: 0.03452823273906375
+    code_path_spread: 1.0007983117177306
+    code_paths: 4
+    max: 0.04841730230468735
+    mean: 0.03447809896508506
     seeds: 6
-    std: 0.010646418397347097
-    threshold: 0.07255738997244703
+    std: 0.009969922045239448
+    threshold: 0.07262595345703102
   ppg:
-    mean: 0.040867287106502795
+    code_path_spread: 1.0000000260934911
+    code_paths: 4
+    max: 0.04676317316169756
+    mean: 0.04081210834935362
     seeds: 6
-    std: 0.005301904496734806
-    threshold: 0.07014471780527394
+    std: 0.004985051627027955
+    threshold: 0.07014475974254634
   pt:
-    mean: 0.02635140527656431
+    code_path_spread: 1.0000000315770778
+    code_paths: 4
+    max: 0.03266121638552355
+    mean: 0.02635136530552487
     seeds: 6
-    std: 0.003714386892331994
-    threshold: 0.04899177876498656
+    std: 0.003463734724230493
+    threshold: 0.048991824578285326
   vapg:
-    mean: 0.048086978333347054
+    code_path_spread: 1.0000000597059546
+    code_paths: 4
+    max: 0.0825798474095155
+    mean: 0.0480869070774963
     seeds: 6
-    std: 0.01943379491721565
-    threshold: 0.12387019651511741
+    std: 0.018122039143988588
+    threshold: 0.12386977111427325
 door:
   df-l:
-    mean: 0.961104085634335
+    code_path_spread: 1.8692689375923968
+    code_paths: 4
+    max: 1.5121781697828978
+    mean: 0.8007576605660138
     seeds: 6
-    std: 0.3492083537292724
-    threshold: 2.3573699292701624
+    std: 0.3342299837700101
+    threshold: 2.2682672546743468
   df-l-nc:
-    mean: 1.1877082826201832
+    code_path_spread: 1.0007660704729084
+    code_paths: 4
+    max: 2.2451159975211157
+    mean: 1.163759790849684
     seeds: 6
-    std: 0.5616641170258416
-    threshold: 3.36917247001639
+    std: 0.5322963744624266
+    threshold: 3.3676739962816735
   df-n:
-    mean: 0.7823030460269954
+    code_path_spread: 1.2607372841935802
+    code_paths: 4
+    max: 1.17336588514247
+    mean: 0.7476599950983608
     seeds: 6
-    std: 0.327776263499386
-    threshold: 1.9618150352198542
+    std: 0.21564564094429087
+    threshold: 1.760048827713705
   nis:
-    mean: 0.5868780483831638
+    code_path_spread: 1.000007777833387
+    code_paths: 4
+    max: 0.7225406929323999
+    mean: 0.5868752730256933
     seeds: 6
-    std: 0.11179808814859273
-    threshold: 1.083828828369998
+    std: 0.1042487302035707
+    threshold: 1.0838110393985998
   npm:
-    mean: 0.4405609852180767
+    code_path_spread: 1.0057918341946372
+    code_paths: 4
+    max: 0.5068315301038534
+    mean: 0.42947290103818586
     seeds: 6
-    std: 0.053311701249254294
-    threshold: 0.7602731646136167
+    std: 0.06342777035236578
+    threshold: 0.7602472951557802
   ppg:
-    mean: 0.5279560549611388
+    code_path_spread: 1.0000000483769285
+    code_paths: 4
+    max: 0.659940991582577
+    mean: 0.527112831095435
     seeds: 6
-    std: 0.11006734908120111
-    threshold: 0.9897516791016554
+    std: 0.10204476136619922
+    threshold: 0.9899114873738655
   pt:
-    mean: 0.28690796118792444
+    code_path_spread: 1.0000000192718679
+    code_paths: 4
+    max: 0.33489723029946517
+    mean: 0.2869067830595418
     seeds: 6
-    std: 0.03458968630854463
-    threshold: 0.5023504456800086
+    std: 0.03225382540055742
+    threshold: 0.5023458454491978
   vapg:
-    mean: 0.678878332648805
+    code_path_spread: 1.0000000496720114
+    code_paths: 4
+    max: 0.9811134235042344
+    mean: 0.6788660016553282
     seeds: 6
-    std: 0.2129211214986621
-    threshold: 1.4717644395227036
+    std: 0.1985342072463619
+    threshold: 1.4716701352563515
 furnace:
   df-l:
-    mean: 0.0012835074496677233
+    code_path_spread: 1.0318413474807886
+    code_paths: 4
+    max: 0.0017899209648300186
+    mean: 0.0016218681260245702
     seeds: 6
-    std: 0.00012407962410535705
-    threshold: 0.0022344292963729796
+    std: 0.00010222034328471228
+    threshold: 0.002684881447245028
   df-l-nc:
-    mean: 0.0013687639696967398
+    code_path_spread: 1.0204419004347483
+    code_paths: 4
+    max: 0.0020651426042392184
+    mean: 0.0016875418722669814
     seeds: 6
-    std: 0.00011251170339832078
-    threshold: 0.002318660928301157
+    std: 0.00018436131435972168
+    threshold: 0.0030977139063588276
   df-n:
-    mean: 0.0014119478412299611
+    code_path_spread: 1.0194842026591329
+    code_paths: 4
+    max: 0.0019759053520406163
+    mean: 0.0018498453605188582
     seeds: 6
-    std: 0.00015721617240212568
-    threshold: 0.0025091174347620796
+    std: 0.00011938134472766715
+    threshold: 0.0029638580280609244
   nis:
-    mean: 0.0019649443840239187
+    code_path_spread: 1.0000006142320277
+    code_paths: 4
+    max: 0.0020480893746733656
+    mean: 0.0019656667060397866
     seeds: 6
-    std: 8.163909457260055e-05
-    threshold: 0.0030662135254677257
+    std: 7.710748457019038e-05
+    threshold: 0.0030721340620100484
   npm:
-    mean: 0.000617431915919567
+    code_path_spread: 1.0111957059928218
+    code_paths: 4
+    max: 0.0007320114831490371
+    mean: 0.0006482304965048845
     seeds: 6
-    std: 2.117864972717504e-05
-    threshold: 0.000958939564629174
+    std: 4.323807522752002e-05
+    threshold: 0.0010980172247235557
   ppg:
-    mean: 0.0014263408301420791
+    code_path_spread: 1.0000000719491766
+    code_paths: 4
+    max: 0.0015135249132634042
+    mean: 0.0014263408252895478
     seeds: 6
-    std: 7.47353515364185e-05
-    threshold: 0.0022702869376211485
+    std: 6.969116414295321e-05
+    threshold: 0.002270287369895106
   pt:
-    mean: 0.0003431098646165629
+    code_path_spread: 1.0000002009378945
+    code_paths: 4
+    max: 0.0003650767866251446
+    mean: 0.00034310980951553026
     seeds: 6
-    std: 1.5437158840642535e-05
-    threshold: 0.0005476153830133925
+    std: 1.4395198918988918e-05
+    threshold: 0.000547615179937717
   vapg:
-    mean: 0.001312901484774241
+    code_path_spread: 1.0000001009326784
+    code_paths: 4
+    max: 0.0013953660224376102
+    mean: 0.0013129015569943198
     seeds: 6
-    std: 5.605232636165827e-05
-    threshold: 0.0020930485767419755
+    std: 5.2269088350824226e-05
+    threshold: 0.0020930490336564154

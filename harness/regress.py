@@ -126,19 +126,29 @@ def derive_thresholds(config_path: str, seeds: int = 6, out: str | None = None, 
 
 
 def check(runs, thresholds: dict) -> list[str]:
-    """Failure messages (empty when every cell is within its threshold and finite)."""
+    """Failure messages (empty when every (scene, method) is within its threshold and every cell finite).
+
+    The gate is the *median* relMSE over the CI run's seeds, not each seed: at the CI's tiny budget a
+    neural method's relMSE is heavy-tailed (DF-L-NC on cornell-glossy over 40 seeds: median 0.05,
+    but 0.134, 0.220 and 1.244 among them), and another CPU's last bits are another draw from it, so
+    a per-seed gate fails somewhere sooner or later. The median of three exceeds the threshold only
+    where two of the three draws do, while a real regression (a biased estimator, a lost MIS weight)
+    raises every seed. Any non-finite pixel fails its cell on its own."""
     failures = []
     for r in runs.itertuples():
         if r.status != "ok":
             failures.append(f"{r.scene}/{r.method} seed {r.seed}: {r.n_nan_pixels} NaN and {r.n_inf_pixels} Inf pixels")
-        limit = thresholds.get(r.scene, {}).get(r.method)
+    for (scene, method), g in runs.groupby(["scene", "method"], sort=False):
+        limit = thresholds.get(scene, {}).get(method)
         if limit is None:
-            failures.append(f"{r.scene}/{r.method}: no threshold (run `make thresholds`)")
+            failures.append(f"{scene}/{method}: no threshold (run `make thresholds`)")
             continue
-        t = limit["threshold"]
-        if not np.isfinite(r.relmse) or r.relmse > t:
-            failures.append(f"{r.scene}/{r.method} seed {r.seed}: relMSE {r.relmse:.5g} > threshold {t:.5g} "
-                            f"(over by {100 * (r.relmse / t - 1):.1f}%)")
+        t, values = limit["threshold"], g["relmse"].to_numpy(dtype=float)
+        median = float(np.median(values)) if np.all(np.isfinite(values)) else float("nan")
+        if not np.isfinite(median) or median > t:
+            seeds = ", ".join(f"{s} ({v:.5g})" for s, v in zip(g["seed"], values))
+            failures.append(f"{scene}/{method}: median relMSE {median:.5g} over seeds {seeds} > threshold {t:.5g} "
+                            f"(over by {100 * (median / t - 1):.1f}%)")
     return failures
 
 

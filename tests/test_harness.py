@@ -189,7 +189,8 @@ def test_sweep_killed_and_resumed_then_reported(tmp_path):
 
 # ---- CI regression ---------------------------------------------------------------------------------
 def test_ci_config_within_relmse_thresholds(tmp_path):
-    """configs/ci.yaml at its fixed seeds must stay under configs/ci-thresholds.yaml (make thresholds)."""
+    """configs/ci.yaml at its fixed seeds: every (scene, method)'s median relMSE over them must stay under
+    configs/ci-thresholds.yaml (make thresholds)."""
     exp = config.load(os.path.join(ROOT, "configs", "ci.yaml"))
     folder = runner.run_experiment(exp, str(tmp_path / "ci"), quiet=True)
     runs, _ = runner.collect_tables(folder)
@@ -201,11 +202,16 @@ def test_ci_config_within_relmse_thresholds(tmp_path):
 
 
 def test_regression_check_names_cell_value_threshold_and_excess():
+    """The gate is the median over seeds: one heavy-tailed seed passes, two of three fail; a non-finite
+    image fails its cell whatever the median."""
     import pandas as pd
-    runs = pd.DataFrame([{"scene": "door", "method": "pt", "seed": 0, "relmse": 0.6, "status": "ok",
-                          "n_nan_pixels": 0, "n_inf_pixels": 0},
-                         {"scene": "door", "method": "pt", "seed": 1, "relmse": 0.3, "status": "nonfinite",
-                          "n_nan_pixels": 2, "n_inf_pixels": 0}])
-    failures = regress.check(runs, {"door": {"pt": {"threshold": 0.5}}})
-    assert failures[0] == "door/pt seed 0: relMSE 0.6 > threshold 0.5 (over by 20.0%)"
-    assert "2 NaN" in failures[1] and len(failures) == 2
+    row = lambda seed, v, status="ok", nan=0: {"scene": "door", "method": "pt", "seed": seed, "relmse": v,  # noqa: E731
+                                               "status": status, "n_nan_pixels": nan, "n_inf_pixels": 0}
+    th = {"door": {"pt": {"threshold": 0.5}}}
+    assert regress.check(pd.DataFrame([row(0, 0.3), row(1, 9.0), row(2, 0.4)]), th) == []
+    failures = regress.check(pd.DataFrame([row(0, 0.6), row(1, 0.3, "nonfinite", 2), row(2, 0.7)]), th)
+    assert failures[0] == "door/pt seed 1: 2 NaN and 0 Inf pixels"
+    assert failures[1] == ("door/pt: median relMSE 0.6 over seeds 0 (0.6), 1 (0.3), 2 (0.7) > threshold 0.5 "
+                           "(over by 20.0%)") and len(failures) == 2
+
+
