@@ -10,6 +10,7 @@ same estimator: NEE with power-heuristic MIS and Russian roulette from depth 5, 
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import time
 
@@ -273,7 +274,7 @@ def bench_neural(args) -> int:
             ratios[name].append(times[name][-1] / times["pt"][-1])
     cost = {name: statistics.median(v) for name, v in ratios.items()}
     roof = _roofline_rows(sides, queries, {name: statistics.median(v) for name, v in times.items()},
-                          tcfg.nee, args.repeats)
+                          tcfg.nee)
     result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
               "max_paths": tcfg.max_paths,
               "train_passes": args.train_passes, "inference_in_kernel": not (guide.host or guide.compact_queries), "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
@@ -307,17 +308,20 @@ def bench_neural(args) -> int:
     return 0
 
 
-def _roofline_rows(sides: dict, queries: dict, seconds: dict, nee: bool, repeats: int) -> list[dict]:
+def _roofline_rows(sides: dict, queries: dict, seconds: dict, nee: bool) -> list[dict]:
     """The roofline of every timed guide that counts its work (``query_work``), from the guided
     vertices its training passes recorded (mean per pass) and the median guiding-only pass times."""
-    rows = []
+    rows, cache = [], {}
     for name, tr in sides.items():
         counter = getattr(tr.guide, "query_work", None)
         work = counter(1.0 if nee else 0.0) if counter else None
         if work is None or not queries.get(name):
             continue
         n = statistics.mean(q for q, _ in queries[name])
-        batch = int(min(max(n / statistics.mean(b for _, b in queries[name]), 2 ** 10), 2 ** 18))
-        rates = roofline.reference_rates(work, batch, repeats=max(repeats, 3))
+        # the batch a layer sees: the pass's queries spread over its bounces, rounded to a power of two
+        # so guides on the same scene share one reference measurement
+        per_bounce = n / statistics.mean(b for _, b in queries[name])
+        batch = 2 ** round(math.log2(min(max(per_bounce, 2 ** 10), 2 ** 18)))
+        rates = roofline.reference_rates(work, batch, cache=cache)
         rows.append(roofline.roofline_row(name, work, n, batch, seconds[name], seconds["pt"], rates))
     return rows

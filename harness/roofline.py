@@ -6,8 +6,9 @@ same run, and how far the measured pass is from it.
   layer shape at the pass's batch size, fp32, and bf16 where the CPU reports AMX or AVX512-BF16 (without
   that hardware bf16 is emulated and slower than fp32, so it is no reference). Median of a few calls
   after a warm-up call.
-* Reference gather rate: ``index_select`` of random rows from a table of the grid's size and row width
-  (bytes moved per second), the rate a lookup bound by random memory reads can reach.
+* Reference gather rate: random rows from a table of the grid's size and row width, the faster of
+  PyTorch's ``index_select`` and a Dr.Jit packet gather (bytes moved per second): the rate a lookup
+  bound by random memory reads reaches here.
 * Floor of the guide's share of a pass: queries x (sum over layers of MACs / the layer's rate + bytes
   gathered / the gather rate), at the fastest reference precision. Floor of the pass: PT's pass on the
   same tracer (the tracing every method shares) plus that.
@@ -66,34 +67,57 @@ def gemm_rate(in_dims: int, out_dims: int, batch: int, dtype, repeats: int = 5) 
 
 
 def gather_rate(row_bytes: int, table_bytes: int, rows: int, repeats: int = 5) -> float:
-    """Bytes per second of ``index_select`` of ``rows`` random rows of ``row_bytes`` (float32)."""
+    """Bytes per second of gathering ``rows`` random rows of ``row_bytes`` (float32) from a table of
+    ``table_bytes``: the faster of PyTorch's ``index_select`` and a Dr.Jit packet gather (one
+    ``row_bytes / 4``-wide load per row, as the in-kernel grids read their corners), evaluated."""
+    import drjit as dr
+    import numpy as np
     import torch
-    gen = torch.Generator().manual_seed(0)
+
+    from harness.backend import init
+    mi = init()
     width = max(row_bytes // 4, 1)
-    table = torch.randn(max(table_bytes // (4 * width), 1), width, generator=gen)
-    index = torch.randint(0, table.shape[0], (rows,), generator=gen)
-    seconds = _median_seconds(lambda: torch.index_select(table, 0, index), repeats)
-    return rows * width * 4 / seconds
+    n_rows = max(table_bytes // (4 * width), 1)
+    gen = np.random.default_rng(0)
+    table = torch.from_numpy(gen.standard_normal((n_rows, width), dtype=np.float32))
+    index = torch.from_numpy(gen.integers(0, n_rows, rows))
+    seconds = [_median_seconds(lambda: torch.index_select(table, 0, index), repeats)]
+    jit_table, jit_index = mi.Float(table.reshape(-1).numpy()), mi.UInt32(index.numpy().astype(np.uint32))
+    dr.eval(jit_table, jit_index)
+
+    def jit_gather():
+        out = (dr.gather(mi.ArrayXf, jit_table, jit_index, shape=(width, rows)) if width in (2, 4, 8, 16)
+               else [dr.gather(mi.Float, jit_table, jit_index * width + k) for k in range(width)])
+        dr.eval(out)
+        dr.sync_thread()
+    seconds.append(_median_seconds(jit_gather, repeats))
+    return rows * width * 4 / min(seconds)
 
 
-def reference_rates(query_work, batch: int, bf16: bool | None = None, repeats: int = 5) -> dict:
+def reference_rates(query_work, batch: int, bf16: bool | None = None, repeats: int = 7,
+                    cache: dict | None = None) -> dict:
     """Reference rates for every distinct layer shape (fp32 and, with bf16 hardware, bf16) and gather
     of ``query_work`` at ``batch`` rows: {"gemm": {(in, out): {"fp32": MAC/s, "bf16": MAC/s}},
-    "gather": {(row_bytes, table_bytes): bytes/s}}."""
+    "gather": {(row_bytes, table_bytes): bytes/s}}. ``cache`` (keyed by shape and batch) lets guides
+    that share layer shapes be measured against the same reference."""
     import torch
     bf16 = bf16_hardware() if bf16 is None else bf16
-    gemm = {}
+    cache = {} if cache is None else cache
+    gemm, gather = {}, {}
     for layer in query_work.layers:
         shape = (layer.in_dims, layer.out_dims)
-        if shape not in gemm:
-            gemm[shape] = {"fp32": gemm_rate(*shape, batch, torch.float32, repeats)}
+        key = ("gemm", shape, batch, bf16)
+        if key not in cache:
+            cache[key] = {"fp32": gemm_rate(*shape, batch, torch.float32, repeats)}
             if bf16:
-                gemm[shape]["bf16"] = gemm_rate(*shape, batch, torch.bfloat16, repeats)
-    gather = {}
+                cache[key]["bf16"] = gemm_rate(*shape, batch, torch.bfloat16, repeats)
+        gemm[shape] = cache[key]
     for g in query_work.gathers:
-        key = (g.row_bytes, g.table_bytes)
-        if key not in gather:
-            gather[key] = gather_rate(g.row_bytes, g.table_bytes, int(batch * g.rows), repeats)
+        shape = (g.row_bytes, g.table_bytes)
+        key = ("gather", shape, batch, g.rows)
+        if key not in cache:
+            cache[key] = gather_rate(g.row_bytes, g.table_bytes, int(batch * g.rows), repeats)
+        gather[shape] = cache[key]
     return {"gemm": gemm, "gather": gather}
 
 
