@@ -12,8 +12,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch.nn as nn
-
 
 @dataclass(frozen=True)
 class Layer:
@@ -59,8 +57,10 @@ class QueryWork:
         return tuple(Layer(layer.in_dims, layer.out_dims, layer.evals * evals) for layer in self.layers)
 
 
-def linear_layers(module: nn.Module, evals: float = 1.0, skip: tuple = ()) -> tuple:
-    """Every ``nn.Linear`` in ``module`` (in registration order) as a :class:`Layer`, but those in ``skip``."""
+def linear_layers(module, evals: float = 1.0, skip: tuple = ()) -> tuple:
+    """Every ``nn.Linear`` in ``module`` (in registration order) as a :class:`Layer`, but those in ``skip``.
+    (torch is imported here: a method module imports this one before it knows torch is installed.)"""
+    import torch.nn as nn
     return tuple(Layer(m.in_features, m.out_features, evals) for m in module.modules()
                  if isinstance(m, nn.Linear) and all(m is not s for s in skip))
 
