@@ -309,12 +309,13 @@ def bench_neural(args) -> int:
 
 
 def _roofline_rows(sides: dict, queries: dict, seconds: dict, nee: bool) -> list[dict]:
-    """The roofline of every timed guide that counts its work (``query_work``), from the guided
-    vertices its training passes recorded (mean per pass) and the median guiding-only pass times."""
+    """The roofline of every timed neural guide that counts its work (``TorchGuide.query_work``), from
+    the guided vertices its training passes recorded (mean per pass: one record per guided vertex, the
+    number of queries a pass of that size asks) and the median guiding-only pass times."""
+    from methods.blocks.torch_guide import TorchGuide
     rows, cache = [], {}
     for name, tr in sides.items():
-        counter = getattr(tr.guide, "query_work", None)
-        work = counter(1.0 if nee else 0.0) if counter else None
+        work = tr.guide.query_work(1.0 if nee else 0.0) if isinstance(tr.guide, TorchGuide) else None
         if work is None or not queries.get(name):
             continue
         n = statistics.mean(q for q, _ in queries[name])

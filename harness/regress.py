@@ -3,19 +3,21 @@
 A CI run is deterministic for its fixed seeds on one machine, but not across machines: float results
 differ in the last bits between CPUs (AVX2 or AVX-512 code paths in PyTorch and Dr.Jit, thread counts,
 the project's C kernels or PyTorch's reference), and a training run amplifies that into another guide.
-On an AMD EPYC (AVX2) the CI seed 0 of cornell-glossy/df-l-nc trained to relMSE 0.129 where the Intel
-AVX-512 machine the old thresholds came from gave a value under its 0.107. So a threshold has to cover
-the spread over seeds *and* over code paths, and that is how it is derived (``make thresholds``):
+On an AMD EPYC (AVX2) a CI seed of cornell-glossy/df-l-nc trained to relMSE 0.129 where the Intel
+AVX-512 machine the old thresholds came from gave a value under their 0.107. Two things follow:
 
-* ``--seeds`` seeds disjoint from the CI config's (base seed 1000+) are run under every code path of
-  :data:`CODE_PATHS`: the default, the C kernels off, one thread, and the generic (non-vector) code paths
-  of PyTorch's kernels and MKL. Each changes the order of float operations as another CPU does; the last
-  one simulates, on any machine, a CPU whose vector units differ;
-* threshold = max(mean + max(3·std, 0.25·mean), 1.5·max) over all those values (the max term: PPG's,
-  VAPG's and the neural methods' relMSE at the tiny CI budget is heavy-tailed).
+* thresholds (``make thresholds``) come from ``--seeds`` seeds disjoint from the CI config's (base seed
+  1000+), each run under every code path of :data:`CODE_PATHS`: the default, the C kernels off, one
+  thread, and PyTorch's and MKL's generic (non-vector) kernels. Each changes the order of float
+  operations as another CPU does, on any machine. threshold = max(mean + max(3·std, 0.25·mean),
+  1.5·max) over all those values, a bound for single draws. The paths move the chaotic trainings
+  (DF-L's and DF-N's relMSE by up to 1.9x for one seed) and leave the others as they are;
+* a CPU may still differ in a way none of the paths reproduces (the DF-L-NC seed above), and at the
+  CI's budget a neural method's relMSE is heavy-tailed, so :func:`check` gates the *median* over the
+  CI run's seeds, not each seed.
 
-A real regression (a biased estimator, a lost MIS weight) moves relMSE by far more than this margin.
-``check`` fails naming the cell, its relMSE, the threshold and by how much it is over, and also fails on
+A real regression (a biased estimator, a lost MIS weight) raises every seed, by far more than this
+margin. ``check`` fails naming the cell, the seeds' values, the threshold and the excess, and fails on
 any non-finite pixel.
 """
 from __future__ import annotations

@@ -6,9 +6,9 @@ same run, and how far the measured pass is from it.
   layer shape at the pass's batch size, fp32, and bf16 where the CPU reports AMX or AVX512-BF16 (without
   that hardware bf16 is emulated and slower than fp32, so it is no reference). Median of a few calls
   after a warm-up call.
-* Reference gather rate: random rows from a table of the grid's size and row width, the faster of
-  PyTorch's ``index_select`` and a Dr.Jit packet gather (bytes moved per second): the rate a lookup
-  bound by random memory reads reaches here.
+* Reference gather rate: random rows from a table of the grid's size and row width, the fastest of
+  PyTorch's ``index_select``, a Dr.Jit packet gather and a plain C loop of row copies on every core
+  (bytes moved per second): the rate a lookup bound by random memory reads reaches here.
 * Floor of the guide's share of a pass: queries x (sum over layers of MACs / the layer's rate + bytes
   gathered / the gather rate), at the fastest reference precision. Floor of the pass: PT's pass on the
   same tracer (the tracing every method shares) plus that.
@@ -19,6 +19,7 @@ Not counted (so the floor is a lower bound): encodings, activations, spline and 
 """
 from __future__ import annotations
 
+import os
 import statistics
 import time
 
@@ -68,8 +69,9 @@ def gemm_rate(in_dims: int, out_dims: int, batch: int, dtype, repeats: int = 5) 
 
 def gather_rate(row_bytes: int, table_bytes: int, rows: int, repeats: int = 5) -> float:
     """Bytes per second of gathering ``rows`` random rows of ``row_bytes`` (float32) from a table of
-    ``table_bytes``: the faster of PyTorch's ``index_select`` and a Dr.Jit packet gather (one
-    ``row_bytes / 4``-wide load per row, as the in-kernel grids read their corners), evaluated."""
+    ``table_bytes``: the fastest of PyTorch's ``index_select``, a Dr.Jit packet gather (one
+    ``row_bytes / 4``-wide load per row, as the in-kernel grids read their corners), evaluated, and
+    (where the C kernels build) a plain C loop of row copies on every core."""
     import drjit as dr
     import numpy as np
     import torch
@@ -91,6 +93,11 @@ def gather_rate(row_bytes: int, table_bytes: int, rows: int, repeats: int = 5) -
         dr.eval(out)
         dr.sync_thread()
     seconds.append(_median_seconds(jit_gather, repeats))
+    from methods.blocks import native
+    if native.usable(table):   # a plain C loop of row copies, on every core
+        out = torch.empty(rows, width)
+        threads = os.cpu_count() or 1
+        seconds.append(_median_seconds(lambda: native.gather_rows(table, index, out, threads), repeats))
     return rows * width * 4 / min(seconds)
 
 

@@ -208,3 +208,14 @@ def test_status_names_why_the_kernels_are_off(monkeypatch):
     monkeypatch.setattr(native, "_LIB", None)
     monkeypatch.delenv("PATHGUIDE_NATIVE")
     assert native.library() is not None and native.status() == "on"
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_gather_rows_copies_the_indexed_rows(threads):
+    """The roofline's C gather reference: out[i] = table[index[i]], whatever the slicing into threads."""
+    gen = torch.Generator().manual_seed(4)
+    table = torch.randn(1000, 8, generator=gen)
+    index = torch.randint(0, 1000, (4099,), generator=gen)
+    out = torch.empty(4099, 8)
+    native.gather_rows(table, index, out, threads)
+    assert torch.equal(out, torch.index_select(table, 0, index))

@@ -84,6 +84,8 @@ def library():
                 lib.grid_row_gradients.argtypes = [p, p, i64, i64, p, i64, p, p, i64, p, p]
                 lib.adam_rows.restype = i64
                 lib.adam_rows.argtypes = [p, p, p, p, i64, p, p, i64, i64, p, i64, f32, f32, f32, f32]
+                lib.gather_rows.restype = None
+                lib.gather_rows.argtypes = [p, p, i64, i64, p]
                 _LIB = lib
             except Exception as exc:  # noqa: BLE001 -- any failure means: use the PyTorch path
                 _LIB, _WHY = False, f"{type(exc).__name__}: {exc}"
@@ -143,3 +145,24 @@ def adam_rows(p, m, v, steps, rows, grad, lr_table, b1: float, b2: float, eps: f
     if err < 0:
         raise IndexError(f"adam_rows: row {int(rows[-1 - err])} is outside the table's {p.shape[0]} rows "
                          f"or past the learning-rate table ({lr_table.numel()} steps)")
+
+
+def gather_rows(table, index, out, threads: int = 1) -> None:
+    """out[i] = table[index[i]]: ``table`` (R, W) float32, ``index`` (N,) int64 inside the table, ``out``
+    (N, W) float32, all contiguous CPU tensors; ``threads`` calls on equal slices at once (ctypes
+    releases the GIL for each)."""
+    assert table.is_contiguous() and index.is_contiguous() and out.is_contiguous()
+    width, n = table.shape[1], index.numel()
+    lib = library()
+    bounds = [n * k // threads for k in range(threads + 1)]
+
+    def part(k):
+        lo, hi = bounds[k], bounds[k + 1]
+        lib.gather_rows(_ptr(table), ctypes.c_void_p(index.data_ptr() + 8 * lo), hi - lo, width,
+                        ctypes.c_void_p(out.data_ptr() + 4 * width * lo))
+    if threads == 1:
+        part(0)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(part, range(threads)))

@@ -40,9 +40,9 @@ def log_normalisation(kappa: torch.Tensor, uniform_below: float = UNIFORM_KAPPA)
 def lobe_exponent(wo: torch.Tensor, mu: torch.Tensor, kappa: torch.Tensor) -> torch.Tensor:
     """κ(μ·ω − 1), written −κ|μ − ω|²/2 (the same for unit vectors). In float32, μ built from two
     angles has |μ|² − 1 of about 1e-7, and the dot form carries that as an absolute error into μ·ω − 1,
-    so κ multiplies it: at κ = 1e6 a log-pdf off by 0.1, which shifts a lobe's normalisation by 10 %.
-    The difference form is off by the vectors' length errors only relatively (and squared), so it holds
-    up to NPM's clamp κ = exp(15)."""
+    so κ multiplies it: at κ = 1e6 float32 log-pdfs were off by up to 0.24 and lobes integrated to
+    0.96-1.06 (``tests/test_vmf.py``). The difference form carries the vectors' length errors only
+    relatively (and squared), so it holds up to NPM's clamp κ = exp(15)."""
     d = mu - wo[:, None, :]
     return -0.5 * kappa * (d * d).sum(dim=-1)
 
