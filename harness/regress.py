@@ -11,7 +11,7 @@ AVX-512 machine the old thresholds came from gave a value under their 0.107. Two
   thread, and PyTorch's and MKL's generic (non-vector) kernels. Each changes the order of float
   operations as another CPU does, on any machine. threshold = max(mean + max(3·std, 0.25·mean),
   1.5·max) over all those values, a bound for single draws. The paths move the chaotic trainings
-  (DF-L's and DF-N's relMSE by up to 1.9x for one seed) and leave the others as they are;
+  (DF-L's and DF-N's relMSE by up to 1.9x for one seed) and the others by 3 % at most;
 * a CPU may still differ in a way none of the paths reproduces (the DF-L-NC seed above), and at the
   CI's budget a neural method's relMSE is heavy-tailed, so :func:`check` gates the *median* over the
   CI run's seeds, not each seed.
