@@ -58,15 +58,14 @@ def load_all(config_path: str, kind: str, budgets, overrides: dict) -> list:
 def run_curve(config_path: str, kind: str, budgets, overrides: dict, out: str | None = None,
               quiet: bool = False) -> str:
     """Run (or resume) the config at every budget, then write the curve files; returns the folder."""
-    from harness import config, runner
-    from harness.cli import _report
+    from harness import config, report, runner
     experiments = load_all(config_path, kind, budgets, overrides)
     root = os.path.abspath(out or os.path.join(config.ROOT, "results", experiments[0][1].name + "-curve"))
     if os.path.exists(root) and not os.path.isdir(root):
         raise UserError(f"curve output {root} exists and is not a folder")
     for amount, exp in experiments:
         folder = runner.run_experiment(exp, os.path.join(root, budget_folder(kind, amount)), quiet=quiet)
-        _report(folder)
+        report.write_report(folder)
     paths = write_curve(root, [os.path.join(root, budget_folder(kind, b)) for b, _ in experiments])
     print(f"curve: {paths['md']} (.csv), plots: {', '.join(paths['plots'])}")
     return root

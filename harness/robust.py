@@ -27,6 +27,7 @@ import hashlib
 import json
 import os
 import random
+import dataclasses
 import signal
 import subprocess
 import sys
@@ -37,7 +38,13 @@ import numpy as np
 
 from harness import config
 from harness.images import TMP_PREFIX
-from harness.stress import Outcome
+
+@dataclasses.dataclass
+class Outcome:
+    """One stress or robustness case's result: passed (None: not applicable) and what was seen."""
+    passed: bool | None
+    detail: str
+
 
 SWEEP = """name: robust
 scenes: [cornell-box]

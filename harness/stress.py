@@ -36,13 +36,13 @@ bad inputs through the CLI, a sweep killed and resumed, corrupt cell files, a fa
 """
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 
 import numpy as np
 
 from harness.backend import UserError, init
+from harness.robust import Outcome
 from harness.runner import write_atomic
 
 RECORD_CASES = {  # name -> (kind, share of each pass, passes)
@@ -56,12 +56,6 @@ SCENE_CASES = ("no-emitter", "delta-only", "environment-only", "single-triangle"
                "sun-1e-4sr", "tiny-light", "scale-1e-3", "scale-1e4", "far-from-origin", "grazing-camera")
 QUICK = ("nan-1%", "all-nan-pass", "zero-pdf-1%", "no-emitter", "light-1e6")
 Z_MAX = 3.0  # unbiasedness: |image mean - reference mean| within 3 standard errors
-
-
-@dataclasses.dataclass
-class Outcome:
-    passed: bool | None     # None: not applicable
-    detail: str
 
 
 # ---- guide state -------------------------------------------------------------------------------------

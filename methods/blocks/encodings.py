@@ -10,6 +10,8 @@ import math
 import torch
 import torch.nn as nn
 
+from methods.blocks import training
+
 
 def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """table[index] for a 2-D float32 table; 16- and 8-byte rows are copied as one complex element each
@@ -19,20 +21,6 @@ def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         as_one = torch.complex64 if f == 2 else torch.complex128
         return table.view(as_one).view(-1).index_select(0, index).view(table.dtype).view(-1, f)
     return table.index_select(0, index)
-
-
-def _scatter_add_rows(n_rows: int, index: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
-    """zeros(n_rows, F).index_add_(0, index, src), through the fast 1-D kernel on a complex64 view
-    (pairs of float32 add exactly like float32)."""
-    f = src.shape[1]
-    if src.dtype == torch.float32 and f % 2 == 0:
-        half = f // 2
-        out = torch.zeros(n_rows * half, dtype=torch.complex64, device=src.device)
-        idx = (index.to(torch.int32)[:, None] * half
-               + torch.arange(half, dtype=torch.int32, device=src.device)).view(-1)
-        out.index_add_(0, idx, src.contiguous().view(torch.complex64).view(-1))
-        return out.view(torch.float32).view(n_rows, f)
-    return torch.zeros(n_rows, f, dtype=src.dtype, device=src.device).index_add_(0, index, src)
 
 
 #: on the PyTorch path a row-sparse grid (``DenseGrid(row_sparse_grad=True)``) hands back rows while a
@@ -74,7 +62,6 @@ class _GridInterpolate(torch.autograd.Function):
         # kernel, on the PyTorch path while the batch's corners are at most ROW_SPARSE_UP_TO x the
         # table's rows (past that most rows are touched and its dense gradient is as cheap)
         if tables is not None:
-            from methods.blocks import training
             native = training.native_row_gradients(tables, index, grad_outs)
             if native or index.numel() <= ROW_SPARSE_UP_TO * ctx.n_rows:
                 training.row_gradients_to_tables(tables, index, weight, grad_outs, native_ok=native)
@@ -82,7 +69,7 @@ class _GridInterpolate(torch.autograd.Function):
         grads = []
         for g in grad_outs:
             src = weight[..., None] * g[:, :, None, :]
-            grads.append(_scatter_add_rows(ctx.n_rows, index.reshape(-1), src.reshape(-1, src.shape[-1])))
+            grads.append(training.scatter_add_rows(ctx.n_rows, index.reshape(-1), src.reshape(-1, src.shape[-1])))
         return (None, None, None, *grads)
 
 

@@ -11,8 +11,6 @@ import math
 import torch
 import torch.nn as nn
 
-from methods.blocks.encodings import _scatter_add_rows
-
 
 # ---- row-sparse gradients of grid tables -------------------------------------------------------------
 # A dense grid's gradient touches at most batch x levels x 8 of its ~1 M rows. Written densely it costs
@@ -22,6 +20,20 @@ from methods.blocks.encodings import _scatter_add_rows
 # and its finiteness check read (:func:`row_gradient`); :func:`zero_grad` clears both kinds. On float32
 # CPU tables the C kernels of :mod:`methods.blocks.native` do the reduction and the row update;
 # :func:`add_row_gradient` and :meth:`MaskedAdam._rows_update` are the PyTorch reference.
+def scatter_add_rows(n_rows: int, index: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """zeros(n_rows, F).index_add_(0, index, src), through the fast 1-D kernel on a complex64 view
+    (pairs of float32 add exactly like float32)."""
+    f = src.shape[1]
+    if src.dtype == torch.float32 and f % 2 == 0:
+        half = f // 2
+        out = torch.zeros(n_rows * half, dtype=torch.complex64, device=src.device)
+        idx = (index.to(torch.int32)[:, None] * half
+               + torch.arange(half, dtype=torch.int32, device=src.device)).view(-1)
+        out.index_add_(0, idx, src.contiguous().view(torch.complex64).view(-1))
+        return out.view(torch.float32).view(n_rows, f)
+    return torch.zeros(n_rows, f, dtype=src.dtype, device=src.device).index_add_(0, index, src)
+
+
 def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) -> None:
     """Add rows ``index`` (flat, K) with values ``src`` (K, F) to ``p``'s row gradient, kept as (unique
     rows ascending, their sums); rows whose sum is exactly zero are left out, as the dense masked update
@@ -37,7 +49,7 @@ def add_row_gradient(p: torch.Tensor, index: torch.Tensor, src: torch.Tensor) ->
     rows = mark.nonzero().squeeze(1)
     slot = torch.empty(n_rows, dtype=torch.int32, device=p.device)
     slot[rows] = torch.arange(rows.numel(), dtype=torch.int32, device=p.device)
-    p._row_grad = _without_zero_rows(rows, _scatter_add_rows(rows.numel(), slot[index], src))
+    p._row_grad = _without_zero_rows(rows, scatter_add_rows(rows.numel(), slot[index], src))
 
 
 def _without_zero_rows(rows, values):
