@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 .PHONY: setup test test-all reproduce thresholds bench stress clean-venv
 
 $(STAMP): pyproject.toml
-	@$(PYTHON) harness/backend.py
+	@$(PYTHON) harness/render/backend.py
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and exactly: the CPU wheel, never a CUDA build pulled in by a loose requirement

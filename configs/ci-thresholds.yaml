@@ -1,4 +1,4 @@
-# relMSE thresholds for ci.yaml: max(mean + max(3.0*std, 0.25*mean), 1.5*max) over 6 seeds (base seed 1000+) x code paths default, native-off, one-thread, generic-isa (harness/regress.py); code_path_spread: the largest ratio of one seed's relMSE between code paths. Regenerate with `make thresholds`
+# relMSE thresholds for ci.yaml: max(mean + max(3.0*std, 0.25*mean), 1.5*max) over 6 seeds (base seed 1000+) x code paths default, native-off, one-thread, generic-isa (harness/checks/regress.py); code_path_spread: the largest ratio of one seed's relMSE between code paths. Regenerate with `make thresholds`
 cornell-glossy:
   df-l:
     code_path_spread: 1.3381670864869166

@@ -6,7 +6,7 @@ scenes: [cornell-glossy, door, furnace]
 methods: all               # every registered method (methods/__init__.py); {all: true, except: [...]} to skip some
 budget: {spp: 32}
 spp_per_pass: 8
-runs: 3                    # the gate is the median of the three (harness/regress.py: heavy tails)
+runs: 3                    # the gate is the median of the three (harness/checks/regress.py: heavy tails)
 base_seed: 0
 width: 48
 height: 32

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from harness.backend import UserError
+from harness.errors import UserError
 
 
 def _positive(name):
@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--json", action="store_true", help="last line: one JSON object")
 
     run = sub.add_parser("run", help="run (or resume) an experiment sweep from a YAML config")
-    run.add_argument("config", nargs="+", help="YAML config(s), see harness/config.py and configs/")
+    run.add_argument("config", nargs="+", help="YAML config(s), see harness/experiment/config.py and configs/")
     run.add_argument("--out", help="output folder (default results/<name>; only with one config)")
     run.add_argument("--quiet", action="store_true", help="no progress bars or per-run lines (CI)")
     run.add_argument("--no-report", action="store_true", help="skip writing the tables and plots")
@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     th.add_argument("--methods", nargs="+", default=None,
                     help="re-derive only these methods' thresholds and keep the file's other entries")
     th.add_argument("--code-paths", nargs="+", default=None, metavar="PATH",
-                    help="the float code paths the seeds run under (default: all of harness/regress.py's "
+                    help="the float code paths the seeds run under (default: all of harness/checks/regress.py's "
                          "CODE_PATHS: default native-off one-thread generic-isa)")
     return p
 
@@ -145,33 +145,33 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from harness import backend
+        from harness.render import backend
         backend.init(args.variant)
         if args.command == "reference":
             return _reference(args)
         if args.command == "scene":
             return _scene(args)
         if args.command == "bench" and args.bench == "scenes":
-            from harness.bench import bench_scenes
+            from harness.bench.passes import bench_scenes
             return bench_scenes(args)
         if args.command == "bench" and args.bench in ("neural", "df"):
-            from harness.bench import bench_neural
+            from harness.bench.passes import bench_neural
             return bench_neural(args)
         if args.command == "bench" and args.bench == "method":
-            from harness.bench import bench_method
+            from harness.bench.passes import bench_method
             return bench_method(args)
         if args.command == "bench" and args.bench == "tracer":
-            from harness.bench import bench_tracer
+            from harness.bench.passes import bench_tracer
             return bench_tracer(args)
         if args.command == "run":
             return _run(args)
         if args.command == "curve":
-            from harness import curve
+            from harness.report import curve
             kind, budgets = ("spp", args.spp) if args.spp else ("seconds", args.seconds)
             curve.run_curve(args.config, kind, budgets, _overrides(args.set), args.out, quiet=args.quiet)
             return 0
         if args.command == "stress":
-            from harness import stress
+            from harness.checks import stress
             folder = stress.run_stress(args.methods, quick=args.quick, out=args.out, long_passes=args.long,
                                        robustness=args.robustness)
             print(f"stress table: {folder}/table.md (.csv)")
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
         if args.command == "report":
             return _report(args.folder)
         if args.command == "thresholds":
-            from harness import regress
+            from harness.checks import regress
             path = regress.derive_thresholds(args.config, args.seeds, args.out, args.methods,
                                              tuple(args.code_paths or regress.CODE_PATHS))
             print(f"thresholds: {path}")
@@ -188,7 +188,7 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
-        from harness.runner import WRITE_ERRNOS
+        from harness.files import WRITE_ERRNOS
         if exc.errno not in WRITE_ERRNOS:
             raise
         message = exc.strerror if exc.filename is None else f"cannot write {exc.filename}: {exc.strerror}"
@@ -204,8 +204,9 @@ def main(argv=None) -> int:
 
 
 def _reference(args) -> int:
-    from harness import reference, scenes
-    scene, desc = scenes.load(args.scene, args.width, args.height)
+    from harness.experiment import reference
+    from harness.render import loading
+    scene, desc = loading.load(args.scene, args.width, args.height)
     kwargs = {"folder": args.out} if args.out else {}
     image, meta, status = reference.get_reference(args.scene, max_depth=args.max_depth, spp=args.spp,
                                                   scene=scene, desc=desc, **kwargs)
@@ -218,8 +219,8 @@ def _reference(args) -> int:
 
 def _scene(args) -> int:
     import json
-    from harness import analysis, scenes
-    scene, desc = scenes.load(args.scene)
+    from harness.render import analysis, loading
+    scene, desc = loading.load(args.scene)
     report = analysis.analyze(scene)
     w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
     print(report.to_text(f"{desc['name']} ({desc['kind']}, {w}x{h})"))
@@ -231,7 +232,7 @@ def _scene(args) -> int:
 def _run(args) -> int:
     import os
 
-    from harness import config, runner
+    from harness.experiment import config, sweep
     if args.out and len(args.config) > 1:
         raise UserError("--out needs exactly one config")
     overrides = _overrides(args.set)
@@ -241,13 +242,13 @@ def _run(args) -> int:
         overrides["executor"] = executor
     experiments = [config.load(path, overrides) for path in args.config]  # all validated before any work
     if any(e.executor["type"] == "ray" for e in experiments):
-        from harness.cluster import import_ray
+        from harness.experiment.ray_executor import import_ray
         import_ray()  # one error line before any work where Ray is missing
     status = 0
     for exp in experiments:
         try:
-            folder = runner.run_experiment(exp, args.out, quiet=args.quiet)
-        except runner.CellsFailed as exc:  # the others finished: tables from them, then status 1
+            folder = sweep.run_experiment(exp, args.out, quiet=args.quiet)
+        except sweep.CellsFailed as exc:  # the others finished: tables from them, then status 1
             folder = os.path.abspath(args.out or os.path.join(config.ROOT, "results", exp.name))
             print(f"error: {exc}", file=sys.stderr)
             status = 1
@@ -258,10 +259,10 @@ def _run(args) -> int:
 
 def _report(folder) -> int:
     import os
-    from harness import report
+    from harness.report.write import write_report
     if not os.path.isdir(os.path.join(folder, "cells")):
         raise UserError(f"{folder} is not an experiment folder (no cells/)")
-    paths = report.write_report(folder)
+    paths = write_report(folder)
     print(f"tables: {paths['table_md']} (.csv, .tex), ranking: {paths['ranking']}, "
           f"plots: {os.path.join(folder, 'plots')}, page: {paths['html']}")
     return 0

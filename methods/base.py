@@ -51,7 +51,7 @@ class Query:
     n: Any   # mi.Vector3f: shading normal
     wi: Any  # mi.Vector3f: unit direction towards the previous vertex (Mitsuba's si.wi, in world space)
     # mi.Float, only for product_inputs: roughness on the microfacet alpha scale, per lane (see
-    # harness.tracer.bsdf_roughness): a glossy lobe's alpha (principled: roughness², anisotropic:
+    # harness.render.tracer.bsdf_roughness): a glossy lobe's alpha (principled: roughness², anisotropic:
     # sqrt(alpha_u·alpha_v)), 1 for a diffuse BSDF without a glossy lobe, 0 for delta-only BSDFs and
     # glossy ones exposing no roughness attribute. None where the tracer skips product inputs because
     # every surface is diffuse, i.e. where every lane would get 1.
@@ -357,7 +357,7 @@ class Guide:
 
     # ---- setup -------------------------------------------------------------------------------------
     def prepare(self, scene, analysis=None) -> None:
-        """Called once before the first pass with the scene and its ``harness.analysis.SceneReport``
+        """Called once before the first pass with the scene and its ``harness.render.analysis.SceneReport``
         (bounds, lobes, emitters), e.g. to set up a spatial structure over the scene bounds."""
 
     # ---- required core -----------------------------------------------------------------------------

@@ -36,7 +36,7 @@ recommendation:
   chunks, so the optimizer takes as many steps per sample as DF does. Batches and minimum batches
   scale with the pixel count (``reference_pixels``, scaling).
 * NRC rewrite without a delta-chain walk: a record whose next vertex has no smooth lobe (a delta-only
-  surface, a miss) keeps its MC incident radiance; the spec's walk-back over delta records is needed
+  surface, a miss) keeps its MC incident radiance; the authors' walk-back over delta records is needed
   only where records are kept at delta vertices, which this tracer never makes. The record of a path
   ended by Russian roulette keeps its MC value too (RR starts at depth 5 > the trained depths 0..3).
 * The NRC's training target divides by the exact mixture pdf (records have p > 0); the code adds 1e-5.

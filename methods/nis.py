@@ -37,7 +37,7 @@ mapped to world directions by the equal-area cylindrical map, as a path guide on
   on its own compacted batch of lanes.
 
 Presets (``preset``; explicit keys win): ``cpu`` (the default here: PQ, 3x64 MLP, fixed α = 0.5, 2^14
-records per step), ``gpu`` (the spec's default for a GPU: the U-Net, learned α, 2^16 records per step;
+records per step), ``gpu`` (the paper's setting for a GPU: the U-Net, learned α, 2^16 records per step;
 on the 2-core CPU a U-Net step at 2^16 costs about 18 s, which is why it is not the default here) and
 ``df-protocol`` (the U-Net with fixed α = 0.3, for ``preset: paper`` experiments).
 

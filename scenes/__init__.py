@@ -2,7 +2,7 @@
 assets (no downloads). Each entry: builder(mi, width, height) -> dict, its default resolution, and the
 light-transport challenge it poses (``scenes/README.md`` says why guiding should help or not).
 
-Load them through ``harness.scenes.load(name)``, which also accepts any Mitsuba 3 XML path.
+Load them through ``harness.render.loading.load(name)``, which also accepts any Mitsuba 3 XML path.
 """
 from __future__ import annotations
 

@@ -36,7 +36,8 @@ TOLERANCE = {"torch": 2e-3, "drjit": 1e-5}   # max |a - b| / (mean |a| + 1e-3) p
 
 
 def render_all(methods: list[str]) -> dict[str, dict[str, np.ndarray]]:
-    from harness import config, runner, scenes
+    from harness.experiment import cell, config
+    from harness.render import loading
     out = {}
     for method in methods:
         with tempfile.TemporaryDirectory() as tmp:
@@ -46,9 +47,9 @@ def render_all(methods: list[str]) -> dict[str, dict[str, np.ndarray]]:
             exp = config.load(path)
         images = {}
         for spec in exp.scenes:
-            scene, _ = scenes.load(spec, exp.width, exp.height)
+            scene, _ = loading.load(spec, exp.width, exp.height)
             ref = np.ones((exp.height, exp.width, 3))
-            _, _, image = runner.run_cell(exp, scene, ref, exp.methods[0], exp.seeds()[0])
+            _, _, image = cell.run_cell(exp, scene, ref, exp.methods[0], exp.seeds()[0])
             images[spec] = image
         out[method] = images
         print(f"rendered {method}", flush=True)

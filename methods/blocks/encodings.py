@@ -25,10 +25,9 @@ def _gather_rows(table: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 #: on the PyTorch path a row-sparse grid (``DenseGrid(row_sparse_grad=True)``) hands back rows while a
 #: batch's corner count is at most this many times the table's rows, else a dense gradient (see
-#: ``_GridInterpolate.backward``). DF step, rows vs dense, interleaved, uniform positions (the worst case
-#: for rows), 2-core CPU: 180 vs 203 ms at 1.01x (2^14 records), 261 vs 245 ms at 1.52x, 292 vs 270 ms
-#: at 2.03x. With the C kernels (methods.blocks.native) rows win at every size measured (DF step at 2^15,
-#: 2^16, 2^17 records: 197 vs 286, 336 vs 425, 700 vs 932 ms), so they always hand back rows.
+#: ``_GridInterpolate.backward``): past that, scattering rows costs more than a dense add. With the C
+#: kernels (methods.blocks.native) rows won at every size measured, so they always hand back rows
+#: (docs/measurements.md, "constants measured").
 ROW_SPARSE_UP_TO = 1.25
 
 
@@ -178,7 +177,7 @@ class DenseGrid(nn.Module):
         return self.interpolate(*self.lookup(x))
 
 
-_SH_C = {
+SH_C = {
     "c0": 0.5 / math.sqrt(math.pi),
     "c1": math.sqrt(3.0) / (2.0 * math.sqrt(math.pi)),
     "c2a": math.sqrt(15.0) / (2.0 * math.sqrt(math.pi)),
@@ -197,7 +196,7 @@ def spherical_harmonics_deg4(d: torch.Tensor) -> torch.Tensor:
     vector d (B, 3). The network's (wi + 1)/2 input is evaluated on 2*input - 1 = wi, so pass wi itself."""
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     xx, yy, zz = x * x, y * y, z * z
-    c = _SH_C
+    c = SH_C
     return torch.stack([
         torch.full_like(x, c["c0"]),
         -c["c1"] * y, c["c1"] * z, -c["c1"] * x,
@@ -247,7 +246,7 @@ def frequency_encoding(x: torch.Tensor, octaves: int = 12) -> torch.Tensor:
 def spherical_harmonics_deg2(d: torch.Tensor) -> torch.Tensor:
     """Real orthonormal SH, bands 0 and 1 (4 features, tiny-cuda-nn "degree 2"): the first four of
     :func:`spherical_harmonics_deg4`, 1/(2√π), −√3/(2√π)·y, √3/(2√π)·z, −√3/(2√π)·x."""
-    c0, c1 = _SH_C["c0"], _SH_C["c1"]
+    c0, c1 = SH_C["c0"], SH_C["c1"]
     return torch.stack([torch.full_like(d[:, 0], c0), -c1 * d[:, 1], c1 * d[:, 2], -c1 * d[:, 0]], dim=1)
 
 

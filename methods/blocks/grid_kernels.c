@@ -76,7 +76,7 @@ int64_t adam_rows(float *param, float *exp_avg, float *exp_avg_sq, int32_t *step
 }
 
 /* out[i] = table[index[i]] for rows of `width` floats, i in [0, n): the plain random-row gather that
- * the roofline (harness/roofline.py) takes as this machine's gather reference, no checks (the caller
+ * the roofline (harness/bench/roofline.py) takes as this machine's gather reference, no checks (the caller
  * draws the indices inside the table). */
 void gather_rows(const float *table, const int64_t *index, int64_t n, int64_t width, float *out)
 {

@@ -194,8 +194,8 @@ class JitDenseGrid:
     def interpolate_many(self, table, lookup: list, count: int) -> list:
         """The features of ``count`` grids interleaved in ``table`` (:meth:`table`), one list each. A
         corner's row of count x features floats is one packet gather when that is 2, 4, 8 or 16 floats
-        (on door's DF-L pass one 8-float gather per corner instead of two 4-float ones: 0.524 vs 0.552 s,
-        2-core CPU); the weighted sums run in the same order as for a single grid."""
+        (one 8-float gather per corner for DF's two grids instead of two 4-float ones, measured faster:
+        docs/measurements.md); the weighted sums run in the same order as for a single grid."""
         dr, mi = _mi()
         f = self.features
         width = f * count
@@ -220,7 +220,7 @@ class JitDenseGrid:
 # ---- encodings --------------------------------------------------------------------------------------
 def spherical_harmonics_deg4(d) -> list:
     """16 real SH of bands 0..3 of the unit vector d (``encodings.spherical_harmonics_deg4``)."""
-    from methods.blocks.encodings import _SH_C as c
+    from methods.blocks.encodings import SH_C as c
     dr, mi = _mi()
     x, y, z = d[0], d[1], d[2]
     xx, yy, zz = x * x, y * y, z * z

@@ -1,9 +1,9 @@
 """The C kernels of ``grid_kernels.c`` (row-sparse grid gradients and Adam over touched rows), compiled
 on first use with the system C compiler and called through ctypes on PyTorch's CPU buffers.
 
-Why: a DF train step spent ~23 of its ~75 ms in the two grids' sparse gradients and ~10 ms in Adam over
-their rows, as sequences of PyTorch gathers, scatters and scans (2-core CPU, 8,832 records); the C loops
-do each in one pass. The PyTorch code in :mod:`methods.blocks.training` stays the reference (tests
+Why: as sequences of PyTorch gathers, scatters and scans, the two grids' sparse gradients and Adam over
+their rows took close to half of a DF train step (docs/measurements.md, "constants measured"); the C
+loops do each in one pass. The PyTorch code in :mod:`methods.blocks.training` stays the reference (tests
 compare the two) and the fallback: without a compiler, on a GPU tensor, or with
 ``PATHGUIDE_NATIVE=0`` in the environment, nothing here is used.
 

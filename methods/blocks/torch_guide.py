@@ -110,9 +110,8 @@ class RecordTensors(Mapping):
 
     #: a pass whose released records reach this size hands Dr.Jit's freed blocks back to the system
     #: (1280x720 DF-L: 2.4 GB per copy, the 8 GB bound needs it). Smaller passes keep them cached: the
-    #: next pass would fault every page in again, and on this VM that cost more than the update saved
-    #: (door DF-L, 16 spp per pass: training pass 5.2-5.9 s with the flush, 2.4-2.8 s without; peak RSS
-    #: 2.65 -> 2.95 GB)
+    #: next pass would fault every page in again, which cost more than the memory saved
+    #: (docs/measurements.md, "constants measured")
     FLUSH_ABOVE_BYTES = 2 ** 30
 
 
@@ -206,9 +205,9 @@ class TorchGuide(Guide):
 
     #: rows per call when a network is evaluated on a whole pass's records (``infer_in_batches``): its
     #: activations then take (rows x width) floats, not (records x width). On the CPU a chunk whose
-    #: activations stay in the core's cache is also the fast one: the NRC on 400k rows, 2-core CPU, ran at
-    #: 0.55 us per row in chunks of 2^13 (64 floats x 8192 = 2 MB per layer) against 1.32 us in chunks of
-    #: 2^18; a GPU wants large calls. ``INFER_ROWS`` (an int) overrides both.
+    #: activations stay in the core's cache (64 floats x 8192 = 2 MB per layer) is also the fast one
+    #: (docs/measurements.md, "constants measured"); a GPU wants large calls. ``INFER_ROWS`` (an int)
+    #: overrides both.
     INFER_ROWS_CPU = 2 ** 13
     INFER_ROWS_GPU = 2 ** 18
     INFER_ROWS = None

@@ -41,7 +41,7 @@ def lobe_exponent(wo: torch.Tensor, mu: torch.Tensor, kappa: torch.Tensor) -> to
     """κ(μ·ω − 1), written −κ|μ − ω|²/2 (the same for unit vectors). In float32, μ built from two
     angles has |μ|² − 1 of about 1e-7, and the dot form carries that as an absolute error into μ·ω − 1,
     so κ multiplies it: at κ = 1e6 float32 log-pdfs were off by up to 0.24 and lobes integrated to
-    0.96-1.06 (``tests/test_vmf.py``). The difference form carries the vectors' length errors only
+    0.96-1.06 (``tests/methods/test_vmf.py``). The difference form carries the vectors' length errors only
     relatively (and squared), so it holds up to NPM's clamp κ = exp(15)."""
     d = mu - wo[:, None, :]
     return -0.5 * kappa * (d * d).sum(dim=-1)

@@ -1,5 +1,5 @@
 """What one tracer query costs a neural guide: the dense layers it evaluates and the table bytes it
-gathers, counted from the network shapes. The harness turns this into a roofline (``harness/roofline.py``):
+gathers, counted from the network shapes. The harness turns this into a roofline (``harness/bench/roofline.py``):
 the time the same work takes at the machine's reference rates, measured in the same run.
 
 A *query* is one guided vertex as the tracer asks it (``Guide.vertex``): with a fixed BSDF fraction the

@@ -74,44 +74,11 @@ Deviations from the papers and their code, and why:
 Left out: the 32-records-per-path cap (paths are at most ``max_scattering_events`` long, 6 by
 default). The optional S-tree memory cap (off by default in the PPG code).
 
-vapg (variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment).
-**At the budgets of this machine vapg loses to PT, and that is the method, not a bug** (measured
-Dec 2026 in the DF paper protocol: no NEE/RR, alpha = 0.3, 6 events, 256 spp, 4 spp per pass,
-door, seeds 0-2; relMSE mean ± std):
-
-* 192x108: PT 1.03 ± 0.05, PPG 0.98 ± 0.13, vapg 2.19 ± 0.67; at 1024 spp PT 0.27 ± 0.01,
-  PPG 0.23 ± 0.02, vapg 0.52 ± 0.06. More spp barely helps; more pixels (more training paths at
-  equal spp) does: PPG/PT and vapg/PT are 2.1 and 4.5 at 96x54, 0.94 and 2.1 at 192x108, 0.51
-  and 1.11 at 384x216 (2 seeds), roughly halving per 4x pixels. The DF paper's 1280x720 has 44x
-  our pixels, which puts its vapg 3.8x and PPG 9.7x better than PT within reach of this trend.
-* Against the budget (``python -m harness curve configs/vapg-spp.yaml --spp 64 128 ... 4096``, one
-  run per budget, 3 seeds): vapg/PT is 1.59x at 64 spp, 1.80, 2.07, 2.46, 2.51x at 1024, then falls,
-  1.55x at 2048 and 1.07x at 4096 (paired interval 0.40-2.81: no longer distinguishable from PT).
-  Up to 1024 spp PT gains as 1/N and vapg slower; beyond it the trees, trained on more paths per
-  D-tree, finally pay: vapg 0.669 -> 0.075 over 4x the samples (8.9x), PT 0.263 -> 0.067 (3.9x).
-  So at 192x108 vapg does not overtake PT by 4096 spp, and the trend puts the crossing near 8192.
-  PPG overtakes PT from 2048 spp (0.56x, interval 0.38-0.84; 0.41x at 4096, 0.26-0.64) and is within
-  noise of it below (0.86-1.03x).
-* Resolution and budget together (``configs/vapg-spp.yaml`` with ``scale=2``, 384x216, 1024 spp, 3 seeds,
-  reference 16384 spp, floor 0.0008): PT 0.266 ± 0.004, PPG 0.0547 ± 0.001, vapg 0.150 ± 0.015; paired
-  ratios to PT 0.21x [0.19, 0.23] and 0.56x [0.43, 0.73]. With 4x the pixels both beat PT clearly and
-  in the DF paper's order (PPG < vapg < PT), so vapg losing at 192x108 is a small-budget property.
-* Why: without NEE only about 40 records per D-tree carry light when the final trees are built,
-  and squaring their pixel-relative contributions (beta_k·f·cos·L/I_px) leaves an energy-weighted
-  effective sample size (Σv)²/Σv² of 1.1-1.7 records per D-tree at 4-32 training passes (PPG's
-  radiance target: 17-323; ``simple``: about 20; the reference image as I_px: 1.8; a constant
-  I_px: 2.0, so the squared path prefix makes the tail, not the noise of I_px). Each D-tree is a
-  spike around one training path that 1 - alpha = 70 % of the samples follow, while paths that
-  find the light elsewhere carry up to 1/alpha per bounce: 93 % of vapg's untrimmed error sits in
-  the top 0.1 % of elements (PT: 13 %).
-* Checked and correct: the record's pixel (lane // spp, row-major), the sqrt(s·4^-d) build and
-  m = p_g/p, as the VAR code does them (tests/test_vapg_*.py).
-* Ablations at 192x108 (the ``estimate_*``, ``sqrt_build`` and ``mis_compensation`` options),
-  none of which beats PT: the reference image as I_px 2.18 ± 1.06, floor 0.1 1.65 ± 0.45,
-  unfiltered I_px 1.93 ± 0.04, the last iteration's image 2.54 ± 0.10, no m 2.30 ± 0.02, no sqrt
-  3.72 ± 0.80, render passes only 2.19 ± 0.68, alpha = 0.5 1.34 ± 0.28 (PPG 0.77 ± 0.16),
-  learned alpha 1.41 ± 0.48, ``simple`` 1.08 ± 0.32. The fixed alpha = 0.3 of the protocol hurts
-  vapg much more than PPG.
+vapg (variance-aware path guiding: the SD-tree learns sqrt of the pixel-relative second moment)
+loses to PT at this machine's small budgets and resolutions and beats it, in the paper's order, at 4x
+the pixels: a property of the method at few training paths per D-tree (each D-tree is a spike around
+the one or two training paths that dominate its squared target), not a bug. The measurements, the
+budget curve and the ablations are in ``docs/measurements.md`` ("vapg at small budgets").
 
 Conventions: the square is the cylindrical equal-area map of the full sphere,
 ``u = (z + 1) / 2``, ``v = phi / (2 pi)``, so ``pdf_omega = pdf_square / (4 pi)``. A D-tree node has four
@@ -126,10 +93,8 @@ package imports Dr.Jit and Mitsuba only inside the functions that need them, and
 """
 from __future__ import annotations
 
-from methods.blocks.sphere import dir_to_square_zup as dir_to_square
-from methods.blocks.sphere import dir_to_square_zup_np as dir_to_square_np
-from methods.blocks.sphere import square_to_dir_zup as square_to_dir
-from methods.blocks.sphere import square_to_dir_zup_np as square_to_dir_np
+from methods.blocks.sphere import dir_to_square_zup as dir_to_square, dir_to_square_zup_np as dir_to_square_np
+from methods.blocks.sphere import square_to_dir_zup as square_to_dir, square_to_dir_zup_np as square_to_dir_np
 from methods.ppg.dtree import (MAX_DEPTH, MAX_NODES, DeviceForest, DTreeForest, device_pdf, device_sample,
                                device_sample_or_pdf, take_trees)
 from methods.ppg.guide import (COMBINATIONS, DIRECTIONAL_FILTERS, DISTRIBUTIONS, FIREFLY_BETA_PDF, NEE_MODES,

@@ -324,8 +324,8 @@ class PPG(Guide):
         self.passes_in_iteration = 0
         self._iteration_start_spp = self._spp_total
         if self.config.estimate_image:
-            from harness.images import read_exr
-            self._estimate = np.asarray(read_exr(self.config.estimate_image)[0], np.float64)[..., :3].reshape(-1, 3) \
+            # Mitsuba reads the EXR itself: a method imports nothing from the harness
+            self._estimate = np.asarray(mi.Bitmap(self.config.estimate_image), np.float64)[..., :3].reshape(-1, 3) \
                 + self.config.estimate_floor
         elif self._image_spp:
             mean = self._image_sum / self._image_spp

@@ -1,0 +1,272 @@
+"""The contract every registered guide must meet, as checks that return what they found wrong
+(used by the test suite, ``tests/checks/test_contract.py``, and by ``python -m harness stress``).
+
+The checks know nothing about any method: a guide is fitted through its own ``update`` on synthetic
+training records (:func:`synthetic_records`, every record field filled, so any method finds what it
+asks for), then its sampler and pdf are examined at one query. ``tests/checks/test_contract.py`` runs them
+over the registry, and over deliberately broken guides to show that they can fail.
+
+Every guide is fitted the same way (:func:`default_fit`: ``prepare``, ``passes`` updates on synthetic
+records, then ``end_training``); nothing here is method-specific.
+"""
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+
+from harness.render.backend import init
+
+mi = init()  # the variant first: the records below are Mitsuba arrays
+import drjit as dr  # noqa: E402
+
+from methods.base import Query, Records  # noqa: E402
+
+INV_4PI = 1.0 / (4.0 * np.pi)
+SIGNIFICANCE = 1e-5   # of the mixture χ² (see mixture_chi2 for why this low)
+
+
+def _unit(*v):
+    v = np.array(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def _cone(d, axis, cos_max, value):
+    return np.where(d @ axis > cos_max, value, 0.0)
+
+
+# incident radiance along direction d (N, 3) -> (N,); every target is > 0 everywhere. Shapes, not
+# scales: :func:`_normalised` gives each a mean of 1 over the sphere (peaks of order 10 to 100).
+# DF's loss weights grow with the radiance (F/p), and at the raw scale (a peak of 1000) its softmax
+# saturated (measured with the records at a single point): DF-L left 1.6 % of the small light's mass
+# at pdf 0, DF-L without cache 40 % of two-lights'. DF without cache saturates even at mean 1
+# (KNOWN_FAILURES in test_contract.py).
+_SHAPES = {
+    "small-bright-light": lambda d: _cone(d, _unit(0.3, 0.5, 0.8), 0.995, 1000.0) + 0.05,
+    "two-lights": lambda d: _cone(d, _unit(-0.6, 0.2, 0.7), 0.99, 300.0) + _cone(d, _unit(0.5, -0.7, -0.2), 0.98, 80.0)
+    + 0.02,
+    "near-uniform": lambda d: 1.0 + 0.1 * d[:, 2],
+    "grazing-lobe": lambda d: np.exp(30.0 * (d @ _unit(1.0, 0.2, 0.04) - 1.0)) * 50.0 + 0.01,
+}
+
+
+def _normalised(shape):
+    d = np.random.default_rng(0).normal(size=(400_000, 3))
+    mean = float(shape(d / np.linalg.norm(d, axis=1, keepdims=True)).mean())
+    return lambda x: shape(x) / mean
+
+
+TARGETS = {name: _normalised(shape) for name, shape in _SHAPES.items()}
+
+
+def query_point(scene) -> np.ndarray:
+    box = scene.bbox()
+    return (np.array(box.min, np.float64).ravel() + np.array(box.max, np.float64).ravel()) / 2
+
+
+BAD_VALUES = {"nan": np.nan, "inf": np.inf, "negative": -5.0, "zero-pdf": None, "huge": 1e30, "subnormal-pdf": 1e-40,
+              "seam-pole": "directions"}
+
+
+def seam_pole_directions(n: int, rng) -> np.ndarray:
+    """(n, 3) unit directions where spherical parametrisations are singular or wrap, for every axis
+    convention at once: the six poles (±x, ±y, ±z exactly) and directions with one coordinate exactly
+    0 (the azimuth seams and the equators of z-up, y-up and x-up maps)."""
+    poles = np.concatenate([np.eye(3), -np.eye(3)])
+    d = rng.normal(size=(n, 3))
+    d[np.arange(n), rng.integers(0, 3, n)] = 0.0
+    d[: n // 3] = poles[rng.integers(0, 6, n // 3)]
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def synthetic_records(target, n: int, p0, spread, rng, spp: int, pixels: int, bad: str | None = None,
+                      bad_share: float = 0.2) -> tuple[Records, int]:
+    """``n`` records in a box of half-size ``spread`` around ``p0`` whose directions are uniform on the sphere and whose incident
+    radiance is ``target(wo)``: f·cos = 1, pdf = 1/(4 pi), drawn at a guided vertex whose BSDF and guide
+    pdfs were both uniform (pdf_bsdf = pdf_guide = 1/(4 pi)), the path ending at the next vertex (so
+    Li = next_Le, no smooth next vertex, no NEE sample). ``bad`` poisons a share (``bad_share``, a
+    fifth by default) of the records for robustness checks: NaN, Inf or 1e30 in Li and the pdf, a
+    negative Li, a zero pdf, a subnormal float32 pdf (1e-40), or (``seam-pole``, valid records) a
+    direction exactly on a pole or seam (:func:`seam_pole_directions`). Returns (records, number poisoned)."""
+    wo = rng.normal(size=(n, 3))
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    Li = np.repeat(target(wo)[:, None], 3, axis=1)
+    pdf = np.full(n, INV_4PI)
+    sel = np.zeros(n, bool)
+    if bad is not None:
+        sel = rng.random(n) < bad_share
+        value = BAD_VALUES[bad]
+        if bad == "seam-pole":
+            wo[sel] = seam_pole_directions(int(sel.sum()), rng)
+            Li[sel] = target(wo[sel])[:, None]
+        elif value is None:
+            pdf[sel] = 0.0
+        elif bad == "subnormal-pdf":
+            pdf[sel] = value
+        else:
+            Li[sel] = value
+            pdf[sel] = value if bad != "negative" else pdf[sel]
+    # positions spread over a box around the query, as records of a scene are: a neural guide trained
+    # on one point sees every step hit the same grid cells and collapses onto one lobe within 60 steps
+    p = p0 + spread * rng.uniform(-1, 1, (n, 3))
+    f3 = lambda a: mi.Vector3f(np.ascontiguousarray(a.T, np.float32))  # noqa: E731
+    c3 = lambda a: mi.Color3f(np.ascontiguousarray(np.broadcast_to(a, (n, 3)).T, np.float32))  # noqa: E731
+    f1 = lambda a: mi.Float(np.ascontiguousarray(np.broadcast_to(a, (n,)), np.float32))  # noqa: E731
+    up = np.broadcast_to([0.0, 0.0, 1.0], (n, 3))
+    return Records.from_fields(
+        p=mi.Point3f(f3(p)), n=f3(up), wi=f3(up), wo=f3(wo), pdf=f1(pdf), bsdf_cos=c3(1.0), Li=c3(Li),
+        bounce=mi.UInt32(np.zeros(n, np.uint32)), sample_index=mi.UInt32(rng.integers(0, pixels * spp, n).astype(np.uint32)),
+        beta=c3(1.0), pdf_bsdf=f1(INV_4PI), pdf_guide=f1(INV_4PI), roughness=f1(1.0), albedo_diffuse=c3(0.5),
+        albedo_specular=c3(0.0), Ls_nee=c3(0.0), next_query=mi.Bool(np.zeros(n, bool)), next_p=mi.Point3f(f3(p + wo)),
+        next_n=f3(-wo), next_roughness=f1(1.0), next_albedo_diffuse=c3(0.5), next_albedo_specular=c3(0.0),
+        next_Le=c3(Li), nee_wo=f3(up), nee_pdf=f1(0.0), nee_Li=c3(0.0), nee_bsdf_cos=c3(0.0), size=n, spp=spp,
+        counts={}), int(sel.sum())
+
+
+class Fit:
+    """What a fit needs: the scene (for ``prepare``), the query point, the target, a seeded generator."""
+
+    def __init__(self, scene, target_name: str, passes: int = 3, n: int = 60_000, spp: int = 4, bad=None,
+                 bad_share: float = 0.2, bad_every_pass: bool = False):
+        self.scene, self.target_name, self.target = scene, target_name, TARGETS[target_name]
+        self.passes, self.n, self.spp, self.bad = passes, n, spp, bad
+        self.bad_share, self.bad_every_pass = bad_share, bad_every_pass
+        self.injected = 0  # records poisoned so far
+        self.p0 = query_point(scene)
+        box = scene.bbox()
+        self.spread = 0.25 * (np.array(box.max, np.float64).ravel() - np.array(box.min, np.float64).ravel())
+        w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+        self.width, self.height = w, h
+        self.rng = np.random.default_rng(zlib.crc32(target_name.encode()))
+
+    def records(self, bad=None) -> Records:
+        records, poisoned = synthetic_records(self.target, self.n, self.p0, self.spread, self.rng, self.spp,
+                                              self.width * self.height, bad, self.bad_share)
+        self.injected += poisoned
+        return records
+
+
+def train_on_synthetic(guide, fit: Fit) -> list:
+    """``passes`` training passes of synthetic records through the training protocol (the first one,
+    or every one with ``fit.bad_every_pass``, poisoned when ``fit.bad`` is set), then the freeze;
+    returns the UpdateResults."""
+    image = np.ones((fit.height, fit.width, 3), np.float32)
+    results = []
+    for i in range(fit.passes):
+        guide.observe_pass(image, fit.spp)
+        results.append(guide.update(fit.records(bad=fit.bad if i == 0 or fit.bad_every_pass else None)))
+    guide.end_training()
+    return results
+
+
+def default_fit(guide, fit: Fit) -> list:
+    """``prepare`` on the fit's scene, then :func:`train_on_synthetic`."""
+    from harness.render.analysis import analyze
+    guide.prepare(fit.scene, analyze(fit.scene))
+    return train_on_synthetic(guide, fit)
+
+
+def fitted(guide, fit: Fit):
+    default_fit(guide, fit)
+    return guide
+
+
+def query(fit: Fit, n: int) -> Query:
+    p = mi.Point3f(*(dr.full(mi.Float, float(c), n) for c in fit.p0))
+    up = mi.Vector3f(dr.zeros(mi.Float, n), dr.zeros(mi.Float, n), dr.full(mi.Float, 1.0, n))
+    return Query(p=p, n=up, wi=up, roughness=None)
+
+
+def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 64, bins_v: int = 32):
+    """χ² of a sampler against the pdf q it reports, without integrating q over bins.
+
+    Half the samples come from the guide, half uniformly from the sphere (u = 1/4 pi); every sample
+    is weighted by 1/m with m = (u + q)/2, the reported pdf of that defensive mixture. Per bin B the
+    weighted mean estimates ∫_B (u + s)/(u + q), the bin's solid angle A exactly when the sampler's
+    true density s equals q, for any q however spiky (a count χ² needs bin integrals of q, which a
+    quadrature gets wrong for piecewise-constant pdfs with cells finer than a bin). Weights are at
+    most 8 pi, and every bin holds uniform samples, so each bin's standard error is reliable even
+    where q is tiny. Returns (statistic, bins, p-value); the statistic is Σ z² over equal-area bins of
+    the z-up square, compared with χ²(bins). Bins must be small against the lobes tested: a sampler
+    whose κ is 5 % off on a κ = 200 vMF lobe gives p = 0.017 with 16 x 8 bins and p = 7e-27 with the
+    default 64 x 32 (1M samples; a correct one: p = 0.57 and 0.61).
+
+    The statistic runs slightly high, because each bin's variance is estimated from the samples that
+    also give its mean (Neyman's χ², about 250 samples per bin): over the registry's exact fits the
+    p-values ranged 0.003-0.47. Hence :data:`SIGNIFICANCE` = 1e-5, far above what real errors give."""
+    from scipy import stats
+    k = bins_u * bins_v
+
+    def per_bin(wo, q):
+        u = np.clip((np.clip(wo[:, 2], -1, 1) + 1) / 2, 0, 1 - 1e-9)
+        v = np.mod(np.arctan2(wo[:, 1], wo[:, 0]) / (2 * np.pi), 1.0)
+        b = (u * bins_u).astype(np.int64) * bins_v + np.minimum((v * bins_v).astype(np.int64), bins_v - 1)
+        w = 1.0 / (0.5 * INV_4PI + 0.5 * q.astype(np.float64))
+        n = len(q)
+        s1 = np.bincount(b, weights=w, minlength=k) / n
+        s2 = np.bincount(b, weights=w * w, minlength=k) / n
+        return s1, (s2 - s1 * s1) / n
+
+    m_g, v_g = per_bin(wo_guide, pdf_guide)
+    m_u, v_u = per_bin(wo_uniform, pdf_at_uniform)
+    estimate, var = 0.5 * (m_g + m_u), 0.25 * (v_g + v_u)
+    z2 = (estimate - 4 * np.pi / k) ** 2 / np.maximum(var, 1e-300)
+    stat = float(np.sum(z2))
+    return stat, k, float(stats.chi2.sf(stat, k))
+
+
+def pdf_integral(pdf_guide, pdf_at_uniform) -> float:
+    """∫pdf over the sphere by MIS of the guide's own samples and as many uniform ones (balance
+    heuristic): every weight q/((u + q)/2) is at most 2, so spikes cost no variance."""
+    q = np.concatenate([pdf_guide, pdf_at_uniform]).astype(np.float64)
+    return float(np.mean(q / (0.5 * INV_4PI + 0.5 * q)))
+
+
+def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significance: float = SIGNIFICANCE) -> list[str]:
+    """Everything wrong with the guide's sampler and pdf at the fit's query point: the χ² of samples
+    against their pdf (:func:`mixture_chi2`), ∫pdf = 1 within 1 %, pdf(sample) equal to the
+    returned pdf, no zero or non-finite pdf or sample, pdf > 0 where the target has its mass
+    (all but 0.1 %)."""
+    problems = []
+    rng = np.random.default_rng(7)
+    u2 = mi.Point2f(rng.random((2, sample_count)).astype(np.float32))
+    wo_dr, pdf_dr = guide.sample(query(fit, sample_count), u2, mi.Bool(True))
+
+    def pdf(w):
+        return guide.pdf(query(fit, dr.width(w)), w, mi.Bool(True))
+
+    wo, given = np.array(wo_dr, np.float64).T, np.array(pdf_dr, np.float64)
+    again = np.array(pdf(wo_dr), np.float64)
+    finite = np.all(np.isfinite(wo), axis=1) & np.isfinite(given) & (given > 0)
+    if not finite.all():
+        problems.append(f"{np.mean(~finite):.3%} of samples have a non-finite direction or a pdf that is not > 0")
+    wo, given, again = wo[finite], given[finite], again[finite]
+    # A guide may recompute its coordinates from the direction (DF: u from z, a float round trip that
+    # its 2^11-frequency triangle wave amplifies), so a few samples may differ by more than 1e-4
+    # relative; a pdf that is simply a different function differs almost everywhere.
+    mismatch = np.mean(~(np.abs(again - given) <= 1e-4 * given))
+    if not mismatch < 1e-3:
+        problems.append(f"pdf(sample) differs from the returned pdf for {mismatch:.2%} of samples")
+    d = rng.normal(size=(len(given), 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    values = np.array(pdf(mi.Vector3f(np.ascontiguousarray(d.T, np.float32))), np.float64)
+    if len(given) and np.all(np.isfinite(values)):
+        stat, dof, p = mixture_chi2(wo, given, d, values)
+        if not p > significance:
+            problems.append(f"χ² rejected: {stat:.1f} for {dof} bins, p = {p:.2e}")
+        integral = pdf_integral(given, values)
+        if not abs(integral - 1) < 0.01:
+            problems.append(f"∫pdf = {integral:.4f}")
+    target = fit.target(d)
+    if not np.all(np.isfinite(values)):
+        problems.append(f"pdf not finite at {np.mean(~np.isfinite(values)):.2%} of directions")
+    else:
+        # Share of the target's mass where the guide cannot sample. 0.00 % for PPG, VAPG and DF-N
+        # after these fits (1M directions); a little is allowed, because a D-tree leaf that got no
+        # record in its building iteration has pdf 0 and the BSDF share of the mixture covers it.
+        # A subnormal pdf counts as 0: no sampler reaches it, and Dr.Jit's kernels flush it to 0
+        # (so a guide's support does not depend on whether it is evaluated in torch or in Dr.Jit).
+        missed = float(target[values < np.finfo(np.float32).tiny].sum() / target.sum())
+        if not missed < 1e-3:
+            problems.append(f"pdf is 0 where {missed:.2%} of the target's mass lies")
+    return problems

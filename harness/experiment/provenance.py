@@ -1,0 +1,63 @@
+"""Provenance: what every stored number carries (commit, versions, variant, device, native kernels)."""
+from __future__ import annotations
+
+import os
+
+from harness.render import backend
+
+
+def provenance() -> dict:
+    """Versions and device to store beside every number."""
+    import platform
+    mi = backend.init()
+    import drjit as dr
+    info = {"variant": backend.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__,
+            "python": platform.python_version(), "machine": platform.machine(),
+            "cpu_count": os.cpu_count(), "device": f"cpu: {cpu_model()} x{os.cpu_count()}"}
+    if backend.variant().startswith("llvm"):
+        info["libllvm"] = os.environ.get("DRJIT_LIBLLVM_PATH")
+    else:
+        info["device"] = f"cuda: {gpu_model()}"
+    from methods.blocks import native
+    info["grid_kernels"] = native.status()   # the C training kernels of grid methods, or why they are off
+    info["git"] = git_revision()
+    return info
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; the platform's processor string elsewhere): equal-time
+    numbers are costs of one machine, so a table names it."""
+    import platform
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return " ".join(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def gpu_model() -> str:
+    """The CUDA device's name, from torch when it is importable, else "GPU"."""
+    try:
+        import torch
+        if torch.cuda.is_available():
+            return torch.cuda.get_device_name(0)
+    except Exception:  # noqa: BLE001 - a name is decoration, never a reason to fail a run
+        pass
+    return "GPU"
+
+
+def git_revision() -> dict:
+    """Commit and dirty flag of the checkout this code runs from (None outside git)."""
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": dirty}

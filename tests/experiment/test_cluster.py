@@ -1,0 +1,116 @@
+"""The Ray executor on a local cluster (this machine's cores): the same cells and numbers as the local
+executor, a failing cell reported while the rest finish, resume after the driver is killed, and one
+error line where Ray is missing."""
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from harness.experiment import config, store, sweep
+from harness.checks import robust
+
+# Ray is the optional extra .[ray]; `make setup` installs it, so CI runs these
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed (.[ray])")
+
+from helpers import ROOT
+SWEEP = """name: ray-sweep
+scenes: [cornell-box]
+methods: [pt, ppg{extra}]
+budget: {{spp: 16}}
+spp_per_pass: 4
+runs: 2
+width: 16
+height: 16
+metrics: {{reference_spp: 256}}
+"""
+RAISING = ', {method: "helpers.guides:RaisingGuide", label: raising}'
+
+
+def _env():
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
+
+
+def _run(cfg, out, *extra, timeout=900):
+    return subprocess.run([sys.executable, "-m", "harness", "run", str(cfg), "--out", str(out), "--quiet",
+                           "--no-report", *extra], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def _cells(out):
+    return {key: store.read_cell(path, key)[0]["row"] for key, path in robust.cell_files(str(out)).items()}
+
+
+@needs_ray
+def test_ray_gives_the_local_cells_reports_a_failing_one_and_the_rest_finish(tmp_path):
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(SWEEP.format(extra=RAISING))
+    local_cfg = tmp_path / "local.yaml"
+    local_cfg.write_text(SWEEP.format(extra=""))
+    sweep.run_experiment(config.load(str(local_cfg)), str(tmp_path / "local"), quiet=True)
+    proc = _run(cfg, tmp_path / "ray", "--executor", "ray")
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "2 cell(s) failed" in errors[0] and "this guide always fails" in errors[0]
+    local, distributed = _cells(tmp_path / "local"), _cells(tmp_path / "ray")
+    assert set(local) == set(distributed) and len(local) == 4  # the keys do not depend on the executor
+    for key, row in local.items():
+        assert np.isclose(distributed[key]["relmse"], row["relmse"], rtol=1e-3), (row["method"], row["seed"])
+        assert distributed[key]["executor"] == "ray" and distributed[key]["node"]
+        assert row["executor"] == "local"
+
+
+@needs_ray
+def test_driver_killed_mid_sweep_then_resumed(tmp_path):
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(SWEEP.format(extra="").replace("runs: 2", "runs: 4"))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "harness", "run", str(cfg), "--out", str(out), "--quiet", "--no-report",
+           "--executor", "ray"]
+    p = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and p.poll() is None and len(robust.cell_files(str(out))) < 2:
+        time.sleep(0.1)
+    assert p.poll() is None, "the sweep finished before the kill"
+    os.killpg(p.pid, signal.SIGKILL)  # the driver and the local cluster it started
+    p.wait()
+    done = {k: os.stat(v).st_mtime_ns for k, v in robust.cell_files(str(out)).items()}
+    assert 2 <= len(done) < 8 and not robust.bad_cells(str(out))
+    proc = _run(cfg, out, "--executor", "ray")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    after = robust.cell_files(str(out))
+    assert len(after) == 8 and all(os.stat(after[k]).st_mtime_ns == t for k, t in done.items())
+    import pandas as pd
+    runs = pd.read_csv(out / "runs.csv")
+    assert len(runs) == 8 and not runs.cell.duplicated().any()
+
+
+def test_executor_ray_without_ray_is_one_line(tmp_path):
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(SWEEP.format(extra=""))
+    code = ("import sys; sys.modules['ray'] = None; from harness.cli import main; "
+            f"sys.exit(main(['run', {str(cfg)!r}, '--out', {str(tmp_path / 'out')!r}, '--executor', 'ray']))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=600)
+    assert robust.one_error_line(proc) == "", proc.stderr
+    assert "needs Ray" in proc.stderr and not (tmp_path / "out").exists()
+
+
+def test_executor_in_the_config_is_validated_and_not_part_of_the_key(tmp_path):
+    base = SWEEP.format(extra="")
+    (tmp_path / "a.yaml").write_text(base + "executor: {type: ray, cpus_per_cell: 2}\n")
+    (tmp_path / "b.yaml").write_text(base)
+    (tmp_path / "c.yaml").write_text(base + "executor: slurm\n")
+    a, b = config.load(str(tmp_path / "a.yaml")), config.load(str(tmp_path / "b.yaml"))
+    assert a.executor == {"type": "ray", "cpus_per_cell": 2} and b.executor == {"type": "local"}
+    m = a.methods[0]
+    assert config.cell_key(a, "k", m, 0, {}) == config.cell_key(b, "k", m, 0, {})
+    from harness.errors import UserError
+    with pytest.raises(UserError, match="unknown executor 'slurm'"):
+        config.load(str(tmp_path / "c.yaml"))
