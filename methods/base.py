@@ -303,6 +303,29 @@ class UpdateResult:
         return self.cache_train_seconds + self.cache_query_seconds
 
 
+@dataclass(frozen=True)
+class Capabilities:
+    """What a guide declares about itself (its class attributes, see :class:`Guide`), read once when
+    the tracer and the cell are built, so neither probes the guide while it runs."""
+    bsdf_only: bool
+    host: bool
+    compact_queries: bool
+    record_fields: frozenset
+    product_inputs: str
+    image_moments: bool
+    query_flags: bool
+
+    @property
+    def trains(self) -> bool:
+        """It learns: training passes collect records for it."""
+        return bool(self.record_fields)
+
+    @property
+    def in_kernel(self) -> bool:
+        """It runs inside the tracer's megakernel (a pure Dr.Jit guide that is not worth compacting)."""
+        return not (self.host or self.compact_queries)
+
+
 class Guide:
     """Base class of all guiding methods; see the module docstring for the contract.
 
@@ -354,6 +377,13 @@ class Guide:
     @property
     def needs_training(self) -> bool:
         return bool(self.record_fields)
+
+    def capabilities(self) -> Capabilities:
+        """This guide's declarations, as the tracer and the cell read them (once)."""
+        return Capabilities(bsdf_only=bool(self.bsdf_only), host=bool(self.host),
+                            compact_queries=bool(self.compact_queries), record_fields=frozenset(self.record_fields),
+                            product_inputs=str(self.product_inputs), image_moments=bool(self.image_moments),
+                            query_flags=bool(self.query_flags))
 
     # ---- setup -------------------------------------------------------------------------------------
     def prepare(self, scene, analysis=None) -> None:

@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 from dataclasses import dataclass
 from typing import ClassVar
@@ -288,9 +287,7 @@ class DistributionFactorization(TorchGuide):
         self.nrc = (df_core.NRCTrainer(lr=c.nrc_lr, l2=c.l2, ema_decay=c.nrc_ema_decay)
                     if c.radiance_cache else None)
         self.inference = self.trainer.ema.module  # the EMA network: all rendering uses it
-        self.stats = {"passes": 0, "df_steps": 0, "nrc_steps": 0, "records": 0, "samples": 0,
-                      "dropped_nonfinite": 0, "skipped_nonfinite_steps": 0, "skipped_passes": 0,
-                      "nrc_negative_clamped": 0}
+        self.stats = self.new_stats("nrc_steps", "nrc_negative_clamped")   # steps: DF's own (θ and φ)
         self.last_loss = math.nan
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         # Render-time evaluation: in the tracer's Dr.Jit kernels (JitDF) by default, or as host torch
@@ -399,16 +396,7 @@ class DistributionFactorization(TorchGuide):
         return wo.cpu().numpy(), pdf.cpu().numpy()
 
     # ---- training ---------------------------------------------------------------------------------------------
-    def update(self, records) -> dict:
-        self.stats["passes"] += 1
-        spp = max(int(records.spp or 1), 1)
-        dropped_before = self.stats["dropped_nonfinite"]
-        batch = self._select(records)
-        rejected = self.stats["dropped_nonfinite"] - dropped_before
-        if batch is None:
-            self.stats["skipped_passes"] += 1
-            print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
-            return UpdateResult(rejected=rejected, stats={"skipped": 1})
+    def learn(self, batch, spp) -> UpdateResult:
         self.timing = {"cache_train_seconds": 0.0, "cache_query_seconds": 0.0}
         if self.nrc is not None:
             self._train_cache(batch, spp)
@@ -419,28 +407,22 @@ class DistributionFactorization(TorchGuide):
             del batch
             F = self._cache_targets(sub) if self.nrc is not None else (sub["bsdf_cos"] * sub["Li"]).mean(dim=1)
             self._df_steps(sub, F, sizes)
-        self.refresh_jit()   # the next pass renders with the new EMA weights
-        return UpdateResult(rejected=rejected, cache_train_seconds=self.timing["cache_train_seconds"],
+        return UpdateResult(cache_train_seconds=self.timing["cache_train_seconds"],
                             cache_query_seconds=self.timing["cache_query_seconds"],
-                            stats={"loss": self.last_loss, "df_steps": self.stats["df_steps"]})
+                            stats={"loss": self.last_loss, "steps": self.stats["steps"]})
 
-    def _select(self, records):
-        """Tensors of the trainable records (vertices below max_train_depth, finite inputs, p > 0), or
-        None."""
-        if not records.size:
-            return None
+    def select(self, records):
+        """(tensors of the trainable records: vertices below max_train_depth, finite inputs, p > 0; or
+        None), count rejected."""
         r = self.record_tensors(records, self.record_fields)
         keep, dropped = self.usable_records(r, self.config.max_train_depth, ("p", "wi", "wo", "Li", "bsdf_cos"))
-        self.stats["dropped_nonfinite"] += dropped
-        n = int(keep.sum())
-        if n == 0:
-            return None
-        self.stats["records"] += n
+        if int(keep.sum()) == 0:
+            return None, dropped
         out = r.take(keep, lambda x: x.float().contiguous() if x.dtype.is_floating_point else x, release=True)
         out["next_query"] = out["next_query"].bool()
         out.setdefault("roughness", None)
         out.setdefault("next_roughness", None)
-        return out
+        return out, dropped
 
     def _cache_inputs(self, p, n, wi, roughness, albedo_d, albedo_s):
         return (self._position(p), wi, self._aux(n, roughness), albedo_d, albedo_s)
@@ -448,7 +430,7 @@ class DistributionFactorization(TorchGuide):
     def _train_cache(self, b, spp):
         """NRC steps on all of this pass's records, on y = L_s(x_k): the NEE at x_k plus the
         BSDF-sampled tail, emission at x_k excluded."""
-        torch, c = self.torch, self.config
+        c = self.config
         own = self._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"], b["albedo_specular"])
         y = b["Ls_nee"] + b["bsdf_cos"] * b["Li"] / b["pdf"][:, None]
         n = y.shape[0]
@@ -456,11 +438,7 @@ class DistributionFactorization(TorchGuide):
         sizes = nrc_batch_plan(n // spp, max(int(c.nrc_batch_cap * self.scale), 128),
                                max(int(c.nrc_min_batch * self.scale), 1), c.nrc_steps_per_frame) * spp
         t0 = time.perf_counter()
-        order = torch.randperm(n, generator=self.generator).to(self.device)
-        start = 0
-        for size in sizes:
-            idx = order[start:start + size]
-            start += size
+        for idx in self.minibatches(n, sizes):
             out = self.nrc.step(tuple(x[idx] for x in own), y[idx])
             self.stats["nrc_steps"] += 1
             self.stats["skipped_nonfinite_steps"] += int(bool(out.get("skipped", False)))
@@ -491,14 +469,10 @@ class DistributionFactorization(TorchGuide):
     def _df_subset(self, n, spp):
         """(batch sizes of this pass's DF steps, the records they use, in step order): a uniform random
         subset (or the first records, ``training_subset: prefix``). Drawn after the cache's steps."""
-        torch, c = self.torch, self.config
+        c = self.config
         sizes = batch_plan(n // spp, int(c.batch * self.scale), max(int(c.min_batch * self.scale), 1),
                            c.steps_per_frame) * spp
-        total = sum(sizes)
-        if c.training_subset == "random":
-            rows = torch.randperm(n, generator=self.generator)[:total].to(self.device)
-        else:
-            rows = torch.arange(total, device=self.device)
+        rows = next(self.minibatches(n, [sum(sizes)], c.training_subset))
         return sizes, rows
 
     def _df_steps(self, b, F, sizes):
@@ -514,12 +488,7 @@ class DistributionFactorization(TorchGuide):
             start += size
             out = self.trainer.step(dict(pos=pos[idx], wi=b["wi"][idx], aux=aux[idx], u=u[idx], v=v[idx],
                                          u_cond=u_cond[idx], F=F[idx], p=b["pdf"][idx]))
-            self.stats["df_steps"] += 1
-            self.stats["samples"] += size
-            if out.get("skipped"):
-                self.stats["skipped_nonfinite_steps"] += 1
-            else:
-                self.last_loss = float(out["loss"])
+            self.count_step(out, size)
 
     def end_training(self) -> dict:
         """Free everything only training needs (raw weights, optimizer moments, the cache); ``memory``

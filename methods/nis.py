@@ -634,8 +634,7 @@ class NeuralImportanceSampling(TorchGuide):
         if self.selector is not None:
             params.append({"params": self.selector.parameters()})
         self.optimizer = torch.optim.Adam(params, lr=c.lr, betas=(0.9, 0.999), eps=1e-8)
-        self.stats = {"passes": 0, "steps": 0, "records": 0, "samples": 0, "dropped": 0, "skipped_nonfinite_steps": 0,
-                      "skipped_zero_weight_steps": 0, "skipped_passes": 0, "clipped_steps": 0}
+        self.stats = self.new_stats("skipped_zero_weight_steps", "clipped_steps")
         self.last_loss = math.nan
         self.frozen = False
         self.use_inference(c.inference)   # in the tracer's kernels (default on LLVM) or host torch batches
@@ -793,45 +792,33 @@ class NeuralImportanceSampling(TorchGuide):
         self.last_loss = float(loss.detach())
         return True
 
-    def update(self, records) -> UpdateResult:
+    def learn(self, b, spp) -> UpdateResult:
         c = self.config
-        b, rejected, spp, skip = self.begin_update(records)
-        if skip is not None:
-            return skip
         n = b["p"].shape[0]
         sizes = batch_plan(n // spp, c.batch, min(c.min_batch, c.batch), c.steps_per_frame) * spp
         if sizes:
             f_hat = self.targets(b)
-            order = torch.randperm(n, generator=self.generator)[:sum(sizes)].to(self.device)
-            start = 0
-            for size in sizes:
-                idx = order[start:start + size]
-                start += size
+            for idx in self.minibatches(n, sizes):
+                size = idx.shape[0]
                 with torch.no_grad():   # the context features carry no gradient: built per batch, once
                     ctx = self._context(b["p"][idx], b["wi"][idx], b["n"][idx])
                 if self.step(dict(ctx=ctx, wo=b["wo"][idx], f_hat=f_hat[idx], p=b["pdf"][idx],
                                   pdf_bsdf=b["pdf_bsdf"][idx])):
                     self.stats["steps"] += 1
                     self.stats["samples"] += size
-            self.refresh_jit()   # the next pass renders with the new weights
-        return UpdateResult(rejected=rejected, stats={"loss": self.last_loss, "steps": self.stats["steps"]})
+        return UpdateResult(stats={"loss": self.last_loss, "steps": self.stats["steps"]})
 
-    def _select(self, records):
+    def select(self, records):
         """(tensors of the trainable records, count rejected): a non-finite field, p <= 0 or p_b < 0 drop
         a record; records with f̂ = 0 are kept."""
-        if not records.size:
-            return None, 0
         r = self.record_tensors(records, self.record_fields)
         keep, dropped = self.usable_records(r, self.config.max_train_depth,
                                             ("p", "n", "wi", "wo", "Li", "bsdf_cos", "pdf_bsdf"))
         bad_pb = keep & (r["pdf_bsdf"] < 0)
         dropped += int(bad_pb.sum())
         keep &= ~bad_pb
-        self.stats["dropped"] += dropped
-        n = int(keep.sum())
-        if n == 0:
+        if int(keep.sum()) == 0:
             return None, dropped
-        self.stats["records"] += n
         return r.take(keep, lambda x: x.float().contiguous(),
                       names=("p", "n", "wi", "wo", "pdf", "bsdf_cos", "Li", "pdf_bsdf")), dropped
 

@@ -263,8 +263,7 @@ class NeuralParametricMixtures(TorchGuide):
             grid_base_resolution=c.grid_base_resolution, grid_per_level_scale=c.grid_per_level_scale,
             width=c.width, hidden_layers=c.hidden_layers)
         self.inference = self.trainer.ema.module   # the EMA network: all rendering uses it
-        self.stats = {"passes": 0, "steps": 0, "records": 0, "samples": 0, "dropped_nonfinite": 0,
-                      "skipped_nonfinite_steps": 0, "skipped_passes": 0, "zero_target_records": 0}
+        self.stats = self.new_stats("zero_target_records")
         self.last_loss = math.nan
         self.use_inference(c.inference)   # in the tracer's kernels (default on LLVM) or host torch batches
 
@@ -381,11 +380,8 @@ class NeuralParametricMixtures(TorchGuide):
             F = F * ((1.0 - float(self.config.bsdf_fraction)) * b["pdf_guide"] / b["pdf"])
         return F
 
-    def update(self, records) -> UpdateResult:
-        torch, c = self.torch, self.config
-        b, rejected, spp, skip = self.begin_update(records)
-        if skip is not None:
-            return skip
+    def learn(self, b, spp) -> UpdateResult:
+        c = self.config
         F = self.targets(b)
         self.stats["zero_target_records"] += int((F == 0).sum())
         n = F.shape[0]
@@ -393,39 +389,20 @@ class NeuralParametricMixtures(TorchGuide):
         sizes = batch_plan(n // spp, int(c.batch * self.scale), max(int(c.min_batch * self.scale), 1),
                            c.steps_per_frame) * spp
         if sizes:
-            total = sum(sizes)
-            if c.training_subset == "random":
-                order = torch.randperm(n, generator=self.generator)[:total].to(self.device)
-            else:
-                order = torch.arange(total, device=self.device)
             pos, aux = self._position(b["p"]), vertex_aux(b["n"], b["roughness"])
-            start = 0
-            for size in sizes:
-                idx = order[start:start + size]
-                start += size
+            for idx in self.minibatches(n, sizes, c.training_subset):
                 out = self.trainer.step(dict(pos=pos[idx], wi=b["wi"][idx], aux=aux[idx], wo=b["wo"][idx],
                                              F=F[idx], p=b["pdf"][idx]))
-                self.stats["steps"] += 1
-                self.stats["samples"] += size
-                if out.get("skipped"):
-                    self.stats["skipped_nonfinite_steps"] += 1
-                else:
-                    self.last_loss = float(out["loss"])
-        self.refresh_jit()   # the next pass renders with the new EMA weights
-        return UpdateResult(rejected=rejected, stats={"loss": self.last_loss, "steps": self.stats["steps"]})
+                self.count_step(out, idx.shape[0])
+        return UpdateResult(stats={"loss": self.last_loss, "steps": self.stats["steps"]})
 
-    def _select(self, records):
+    def select(self, records):
         """(tensors of the trainable records, count rejected): NaN in the position, wo or wi, a zero
         or NaN pdf, NaN in L drop a record; records with F = 0 are kept (they count in the batch)."""
-        if not records.size:
-            return None, 0
         r = self.record_tensors(records, self.record_fields)
         keep, dropped = self.usable_records(r, self.config.max_train_depth, ("p", "wi", "wo", "Li", "bsdf_cos", "beta"))
-        self.stats["dropped_nonfinite"] += dropped
-        n = int(keep.sum())
-        if n == 0:
+        if int(keep.sum()) == 0:
             return None, dropped
-        self.stats["records"] += n
         out = r.take(keep, lambda x: x.float().contiguous(), skip={"sample_index"})
         if out.get("pdf_guide") is None:
             out["pdf_guide"] = self.torch.zeros_like(out["pdf"])

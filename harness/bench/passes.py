@@ -283,7 +283,7 @@ def bench_neural(args) -> int:
                           tcfg.nee)
     result = {"method": args.method, "scene": desc["name"], "resolution": [w, h], "spp_per_pass": args.spp,
               "max_paths": tcfg.max_paths,
-              "train_passes": args.train_passes, "inference_in_kernel": not (guide.host or guide.compact_queries), "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
+              "train_passes": args.train_passes, "inference_in_kernel": guide.capabilities().in_kernel, "torch_threads": torch.get_num_threads(), "variant": prov["variant"],
               "device": prov.get("device"), "table2_ms": table2, "table3_seconds": parts, "table4_bytes": memory,
               "guiding_pass_seconds_median": {name: statistics.median(v) for name, v in times.items()},
               "guiding_cost_vs_pt_median": cost, "stats": frozen, "roofline": roof,
@@ -295,7 +295,7 @@ def bench_neural(args) -> int:
     for row in table2:
         print(f"| {row['batch']} | " + " | ".join(f"{row[k]:.2f}" for k in cols) + " |")
     total = sum(parts.values())
-    in_kernel = not (guide.host or guide.compact_queries)
+    in_kernel = guide.capabilities().in_kernel
     fused = " [method inference runs inside the tracer's kernels: counted in raytrace]" if in_kernel else ""
     print(f"Table 3 ({args.train_passes} training passes of {args.spp} spp, s and share){fused}: "
           + ", ".join(f"{k} {v:.2f} ({100 * v / total:.0f}%)" for k, v in parts.items()))

@@ -52,7 +52,7 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None, warmup: Warmup | N
 
     mseed, tracer = new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(seed))
     guide = tracer.guide
-    trains = guide.needs_training
+    trains = tracer.caps.trains
     reset_peak_rss()
     cell = _CellTally(pending_spp=list(exp.checkpoints_spp), pending_sec=list(exp.checkpoints_seconds))
     kernels_before = kernel_cache_files()
@@ -141,7 +141,7 @@ def _run_pass(tracer, guide, cell: _CellTally, training: bool, pass_spp: int, ru
     with cell.clock:
         start = cell.clock.elapsed
         res = tracer.render_pass(pass_spp, pass_seed(run_seed, cell.passes), collect=training,
-                                 moments=guide.image_moments)
+                                 moments=tracer.caps.image_moments)
         t["inference"] += res.stats.get("guide_seconds", 0.0)
         learned = None
         if training:
@@ -295,13 +295,13 @@ def warm_up(scene, tracer_cfg, method, overrides, spp_pass: int, timed_budget: b
     0.7-0.8 s against 0.04 s; largest first left none.)"""
     sizes = pass_sizes(spp_pass)[::-1] if timed_budget else [spp_pass]
     _, warm = new_tracer(scene, tracer_cfg, method, overrides, method_seed(WARMUP_SEED))
-    if warm.guide.needs_training:
+    if warm.caps.trains:
         for i, size in enumerate(sizes):
             learn_from_pass(warm.guide, warm.render_pass(size, WARMUP_SEED + 2 * i, collect=True,
-                                                         moments=warm.guide.image_moments))
+                                                         moments=warm.caps.image_moments))
         freeze_guide(warm.guide)
     for i, size in enumerate(sizes):
-        warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.guide.image_moments)
+        warm.render_pass(size, WARMUP_SEED + 2 * i + 1, moments=warm.caps.image_moments)
 
 
 def new_tracer(scene, tracer_cfg, method: str, overrides: dict, seed: int):

@@ -194,13 +194,14 @@ class Tracer:
         self.scene = scene
         self.config = config
         self.guide = guide
+        self.caps = guide.capabilities()   # what the guide declares, read once
         from harness.render.analysis import analyze
         self.analysis = analyze(scene)
         # Skip what the scene does not need: no guide where no lobe is smooth, no NEE without emitters,
         # no product inputs for methods that take them optionally when every surface is diffuse.
-        self.guided = not self.guide.bsdf_only and self.analysis.has_smooth
+        self.guided = not self.caps.bsdf_only and self.analysis.has_smooth
         self.nee = self.config.nee and self.analysis.nee_possible
-        mode = self.guide.product_inputs
+        mode = self.caps.product_inputs
         if mode not in ("none", "optional", "required"):
             raise ConfigError(f"{type(self.guide).__name__}.product_inputs must be none, optional or required")
         self.product = self.guided and (mode == "required" or (mode == "optional" and not self.analysis.diffuse_only))
@@ -222,7 +223,7 @@ class Tracer:
         """Which loop a pass runs in: records, host guides and guides that take compacted queries
         need the wavefront."""
         mode = self.config.execution
-        if collect or self.guide.host or self.guide.compact_queries:
+        if collect or not self.caps.in_kernel:
             if mode == "megakernel":
                 raise ConfigError("execution 'megakernel' cannot run host guides, guides that take compacted "
                                   "queries, or collect training records")
@@ -342,7 +343,7 @@ class Tracer:
         if self.config.compaction == "on" and not collect:
             return self._wavefront_compacted(state, sampler, first_lane)
         # built per pass, so it sees the record fields the guide asks for now
-        builder = RecordBuilder(self.config.record_target, self.guide.record_fields) if collect else None
+        builder = RecordBuilder(self.config.record_target, self.caps.record_fields) if collect else None
         bounces, lanes = [], []
         stats = {"bounces": 0}
         bounce = 0
@@ -513,7 +514,7 @@ class Tracer:
         si, guided = v.si, v.guided
         query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
                       roughness=bsdf_roughness(v.bsdf, si, guided) if self.product else None,
-                      flags=v.bsdf.flags() if self.guide.query_flags else None)
+                      flags=v.bsdf.flags() if self.caps.query_flags else None)
         # The light direction only where the light sample can contribute (drawn, visible, non-zero):
         # its pdf under the guide is needed for NEE's MIS weight alone, and a guide skips the
         # evaluation on lanes given the zero vector (on door ~1 % of the lanes have such a sample).
@@ -607,7 +608,7 @@ class Tracer:
     def _guide_vertex(self, query, u2, wo_bsdf, wo_em, guided, evaluated, pick=None) -> GuideVertex:
         """Ask the guide; host guides (and Dr.Jit guides with ``compact_queries``) get an evaluated,
         compacted batch of the lanes that need it."""
-        if not (self.guide.host or self.guide.compact_queries):
+        if self.caps.in_kernel:
             return self.guide.vertex(query, u2, wo_bsdf, wo_em, guided, pick=pick)
         # Evaluate the first half of the bounce once, so the second kernel reads it instead of
         # recomputing the intersection (one intersection per vertex, not two).

@@ -1,7 +1,10 @@
-"""The tracer-facing half every PyTorch guide shares (DF, NPM, next NIS): a host guide
-(:class:`TorchGuide`) that maps the scene box to the networks' [0, 1]³ position input, moves
-Dr.Jit arrays to torch and back, turns a pass's Records into tensors of the usable ones (dropping and
-counting the non-finite), and counts the bytes its networks and optimizers hold.
+"""What every PyTorch guide shares (DF, NPM, NIS): :class:`TorchGuide` maps the scene box to the
+networks' [0, 1]³ position input, moves Dr.Jit arrays to torch and back, turns a pass's Records into
+tensors of the usable ones (dropping and counting the non-finite), counts the bytes its networks and
+optimizers hold, and owns the training protocol: a method supplies :meth:`TorchGuide.select` (which
+records it can use) and :meth:`TorchGuide.learn` (its targets and steps on them, drawn through
+:meth:`TorchGuide.minibatches`); the pass count, the skipped passes, the common counters and the
+refresh of the render-time weights are done here, once.
 
 Dr.Jit arrays cross to torch through DLPack (``.torch()``), so nothing is touched per element in
 Python and CUDA records stay on the GPU.
@@ -167,7 +170,7 @@ class TorchGuide(Guide):
     def refresh_jit(self) -> None:
         """The weights changed: rebuild the export now, outside the tracer's symbolic loop."""
         self.jit = None
-        if not getattr(self, "host", True):
+        if not self.host:
             self.jit_net()
 
     def time_ops(self, batch_sizes, repeats: int) -> list[dict]:
@@ -256,18 +259,63 @@ class TorchGuide(Guide):
         Converted on first access; :meth:`RecordTensors.take` copies the kept rows field by field."""
         return RecordTensors(records, names, self.device)
 
-    def begin_update(self, records):
-        """The start every training pass shares: count it, take its usable records (the subclass's
-        ``_select(records)`` -> (tensors or None, count rejected)) and its spp. Returns (batch, rejected,
-        spp, skip): ``skip`` is the UpdateResult to return when no record was usable (warned about)."""
+    # ---- the training protocol ------------------------------------------------------------------------
+    #: the counters every neural guide keeps (a method adds its own in ``__init__``): training passes,
+    #: optimizer steps, records trained on and drawn into steps, records it could not use (non-finite
+    #: or zero-pdf), steps skipped for a non-finite loss or gradient, passes with no usable record
+    COMMON_STATS = ("passes", "steps", "records", "samples", "dropped_records", "skipped_nonfinite_steps",
+                    "skipped_passes")
+
+    def new_stats(self, *extra: str) -> dict:
+        return dict.fromkeys(self.COMMON_STATS + extra, 0)
+
+    def update(self, records):
+        """One training pass, the same for every neural guide: the usable records (:meth:`select`),
+        the method's steps on them (:meth:`learn`, given the pass's spp: the step plans are per 1-spp
+        frame), then the render-time weights rebuilt from the new ones. A pass with no usable record
+        is counted, warned about and learns nothing."""
         from methods.base import UpdateResult
         self.stats["passes"] += 1
-        batch, rejected = self._select(records)
+        batch, rejected = self.select(records) if records.size else (None, 0)
+        self.stats["dropped_records"] += rejected
         if batch is None:
             self.stats["skipped_passes"] += 1
             print(f"warning: {self.name}: a training pass had no usable records; step skipped", file=sys.stderr)
-            return None, rejected, 1, UpdateResult(rejected=rejected, stats={"skipped": 1})
-        return batch, rejected, max(int(records.spp or 1), 1), None
+            return UpdateResult(rejected=rejected, stats={"skipped": 1})
+        self.stats["records"] += int(batch["p"].shape[0])
+        result = self.learn(batch, max(int(records.spp or 1), 1))
+        self.refresh_jit()   # the next pass renders with the new weights
+        result.rejected = rejected
+        return result
+
+    def select(self, records) -> tuple:
+        """(the trainable records as tensors, with ``p`` among them, or None; the count rejected)."""
+        raise NotImplementedError
+
+    def learn(self, batch: dict, spp: int):
+        """The method's work on one pass's usable records; returns its UpdateResult."""
+        raise NotImplementedError
+
+    def minibatches(self, n: int, sizes, subset: str = "random"):
+        """Index tensors of consecutive minibatches of ``sizes`` rows out of ``n``: a random subset drawn
+        with the guide's generator (one permutation per pass), or the first rows (``prefix``)."""
+        torch = self.torch
+        total = sum(sizes)
+        order = (torch.randperm(n, generator=self.generator)[:total].to(self.device) if subset == "random"
+                 else torch.arange(total, device=self.device))
+        start = 0
+        for size in sizes:
+            yield order[start:start + size]
+            start += size
+
+    def count_step(self, out: dict, size: int) -> None:
+        """Count one trainer step (``out`` as :class:`methods.blocks.training.Trainer` returns it)."""
+        self.stats["steps"] += 1
+        self.stats["samples"] += size
+        if out.get("skipped"):
+            self.stats["skipped_nonfinite_steps"] += 1
+        else:
+            self.last_loss = float(out["loss"])
 
     def usable_records(self, r: dict, max_depth: int, finite_fields) -> tuple:
         """(mask of the records to train on, count dropped): vertices below ``max_depth`` whose

@@ -10,7 +10,6 @@ import pytest
 from harness.experiment import cell, resources, seeds, sweep
 from harness.experiment.budget import TimeBudget
 from harness.experiment import config
-from harness.render import loading
 from harness.errors import UserError
 
 from helpers.configs import BASE  # noqa: E402

@@ -156,7 +156,7 @@ def test_trained_guide_pdf_integrates_to_one_and_matches_its_sampler(interpolati
     """inputs 'one-blob' is the Fig. 4 pair's DF (NIS's one-blob context instead of grid | SH | OneBlob)."""
     s, t, g = trained(interpolation=interpolation, inputs=inputs)
     assert (g.trainer.net.theta_grid is None) == (inputs == "one-blob")
-    assert g.stats["df_steps"] > 0
+    assert g.stats["steps"] > 0
     d, nu, nv = square_grid()
     for i, (p, n, wi) in enumerate(zip(*queries(3, seed=1))):
         rep = lambda x: np.repeat(x[None], len(d), 0)  # noqa: E731
@@ -254,7 +254,7 @@ def test_cache_queries_in_batches_equal_one_call_and_record_bytes_need_no_copy()
     s, t, g = trained(passes=2)
     records = t.render_pass(4, 900, collect=True).records
     assert records.nbytes() == sum(a.nbytes for a in records.numpy().values()) > 0
-    b = g._select(records)
+    b, _ = g.select(records)
     own = g._cache_inputs(b["p"], b["n"], b["wi"], b["roughness"], b["albedo_diffuse"], b["albedo_specular"])
     assert b["p"].shape[0] > 10 * 97
     whole = g.infer_in_batches(g.nrc.ema.module, own)
@@ -271,7 +271,7 @@ def test_targets_on_the_drawn_subset_equal_the_whole_pass_rewrite():
     vertex only where that is a smooth surface: F on the subset equals the rewrite of every record with
     every cache value (what the update did before), taken at the subset's rows."""
     s, t, g = trained(passes=2)
-    b = g._select(t.render_pass(4, 901, collect=True).records)
+    b, _ = g.select(t.render_pass(4, 901, collect=True).records)
     n = b["p"].shape[0]
     b["next_query"] = b["next_query"] & (torch.arange(n) % 3 != 0)      # some misses among the records
     g._train_cache(b, 4)
@@ -358,7 +358,7 @@ def test_bad_records_are_dropped_counted_and_never_reach_the_networks():
                   next_albedo_specular=mi.Color3f(np.zeros((3, n), np.float32)), next_Le=mi.Color3f(np.zeros((3, n), np.float32)),
                   size=n, spp=1)
     g.update(rec)
-    assert g.stats["dropped_nonfinite"] == 40 and g.stats["df_steps"] > 0 and g.stats["nrc_steps"] > 0
+    assert g.stats["dropped_records"] == 40 and g.stats["steps"] > 0 and g.stats["nrc_steps"] > 0
     # the update released the record arrays it copied (the harness reads only counts afterwards)
     assert rec.get("p") is None and rec.get("next_p") is None and rec.size == n
     for module in (g.trainer.net, g.inference):

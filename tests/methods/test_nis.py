@@ -295,7 +295,7 @@ def test_zero_weight_records_never_reach_the_density_and_nan_records_are_dropped
     Li = np.ones((50, 3))
     Li[3] = np.nan
     result = g.update(_records(50, gen, Li=Li, pdf_bsdf=np.full(50, 0.1)))
-    assert result.rejected == 1 and g.stats["dropped"] == 1
+    assert result.rejected == 1 and g.stats["dropped_records"] == 1
 
 
 def test_a_toy_lobe_is_learned_in_a_hundred_steps():

@@ -145,7 +145,7 @@ def test_bad_records_are_dropped_and_counted_exactly():
     p[17, 0] = np.nan
     g = methods.create("npm", {"batch": 256, "min_batch": 128})
     result = g.update(_records(n, gen, pdf=pdf, Li=Li, p=p))
-    assert result.rejected == 18 and g.stats["dropped_nonfinite"] == 18 and g.stats["records"] == n - 18
+    assert result.rejected == 18 and g.stats["dropped_records"] == 18 and g.stats["records"] == n - 18
     assert g.stats["steps"] > 0 and all(torch.isfinite(q).all() for q in g.trainer.net.parameters())
 
 
@@ -391,7 +391,7 @@ def test_guide_counters_reach_the_cell_row(tmp_path):
     ref = np.full((8, 8, 3), loading.furnace_expected(6), np.float32)
     row, _, _ = cell.run_cell(exp, scene, ref, exp.methods[0], 0)
     summary = json.loads(row["guide_summary"])
-    for key in ("steps", "dropped_nonfinite", "gradients_zeroed", "gradients_clamped", "skipped_nonfinite_steps"):
+    for key in ("steps", "dropped_records", "gradients_zeroed", "gradients_clamped", "skipped_nonfinite_steps"):
         assert key in summary, key
     assert summary["passes"] == 1 and summary["bsdf_fraction"] == 0.5
 
