@@ -339,7 +339,7 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
             problems.append(f"biased: image mean {mean_img:.4g} vs native {mean_ref:.4g}, z = {z:.2f}")
     elif float(np.mean(image)) != 0:
         problems.append(f"black scene rendered with mean {float(np.mean(image)):.3g}")
-    lost = f"{row['n_nonfinite_samples']} non-finite samples" + (f", z = {z:+.2f}" if z is not None else "")
+    lost = f"{row.n_nonfinite_samples} non-finite samples" + (f", z = {z:+.2f}" if z is not None else "")
     return Outcome(not problems, "; ".join([lost] + problems))
 
 

@@ -31,13 +31,15 @@ import numpy as np
 
 from harness.experiment import config as config_mod
 from harness.experiment.budget import Clock, Schedule, pass_sizes
+from harness.experiment.row import CellRow
 from harness.experiment.resources import (kernel_cache_files, kernels_compiled_since, peak_rss_mb, release_memory,
                                           reset_peak_rss)
 from harness.experiment.seeds import (WARMUP_SEED, method_seed, pass_seed, seed_global_generators,
                                       seeded_overrides)
 
 
-def run_cell(exp, scene, ref, spec, seed: int, progress=None, warmup: Warmup | None = None) -> tuple[dict, list, np.ndarray]:
+def run_cell(exp, scene, ref, spec, seed: int, progress=None,
+             warmup: Warmup | None = None) -> tuple[CellRow, list, np.ndarray]:
     """Train and render one (scene, method, seed) under the experiment's budget.
 
     ``warmup`` remembers what this process has already compiled (the sweep holds one for all its
@@ -124,11 +126,6 @@ def _end_training_phase_memory(guide, cell: _CellTally) -> None:
     reset_peak_rss()
 
 
-def _max_or_none(*values):
-    known = [v for v in values if v is not None]
-    return max(known) if known else None
-
-
 def _guide_mb(guide) -> float:
     return float(sum(v for v in guide.memory().values() if isinstance(v, (int, float)))) / 2**20
 
@@ -205,32 +202,24 @@ def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int
         cell.conv.append(_convergence_row(spp, elapsed, m))
     from harness.flip import hdr_flip
     m["flip"] = hdr_flip(final, ref)[0]  # the final image only: FLIP costs about a second per image
-    tracing = elapsed - t["inference"] - t["training"] - t["cache"]
-    peak_train, peak_render = cell.memory.get("peak_rss_training_mb"), peak_rss_mb()
-    row = {**m, "spp": spp, "passes": cell.passes, "training_passes": cell.training_passes,
-           "training_share_realised": (cell.train_spp / spp) if spp else 0.0,
-           "training_share_time": (t["training_phase"] / elapsed) if elapsed else 0.0,
-           "budget_error": (elapsed / exp.budget - 1.0) if timed_budget else float("nan"),
-           "seconds": elapsed, "seconds_tracing": tracing, "seconds_inference": t["inference"],
-           "seconds_training": t["training"], "seconds_cache": t["cache"],
-           "seconds_training_phase": t["training_phase"], "peak_rss_mb": _max_or_none(peak_train, peak_render),
-           # by phase: the training phase's (None without training) and the guiding-only phase's
-           "peak_rss_training_mb": peak_train, "peak_rss_render_mb": peak_render,
-           "guide_mb_training": cell.memory.get("guide_mb_training"), "guide_mb_render": _guide_mb(guide),
-           "n_nonfinite_samples": cell.n_bad, "records_dropped": json.dumps(cell.dropped), "method_seed": mseed,
-           "kernels_compiled": cell.kernels_compiled, "pass_log": json.dumps(cell.pass_log),
-           "image_groups": json.dumps([[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(),
-                                                                          image_weights(guide, cell.groups, spp))]),
-           "effective": json.dumps(tracer.effective(), sort_keys=True),
-           "method_config": json.dumps(overrides, sort_keys=True),
-           # the guide's own counters (steps, skipped steps, zeroed gradients, ...), so they reach the results
-           "guide_summary": json.dumps(guide.summary(), sort_keys=True, default=_json_number)}
+    row = CellRow(
+        metrics=m, spp=spp, passes=cell.passes, training_passes=cell.training_passes,
+        training_share_realised=(cell.train_spp / spp) if spp else 0.0,
+        training_share_time=(t["training_phase"] / elapsed) if elapsed else 0.0,
+        budget_error=(elapsed / exp.budget - 1.0) if timed_budget else float("nan"),
+        seconds=elapsed, seconds_tracing=elapsed - t["inference"] - t["training"] - t["cache"],
+        seconds_inference=t["inference"], seconds_training=t["training"], seconds_cache=t["cache"],
+        seconds_training_phase=t["training_phase"],
+        # by phase: the training phase's (None without training) and the guiding-only phase's
+        peak_rss_training_mb=cell.memory.get("peak_rss_training_mb"), peak_rss_render_mb=peak_rss_mb(),
+        guide_mb_training=cell.memory.get("guide_mb_training"), guide_mb_render=_guide_mb(guide),
+        n_nonfinite_samples=cell.n_bad, records_dropped=dict(cell.dropped), kernels_compiled=cell.kernels_compiled,
+        pass_log=list(cell.pass_log),
+        image_groups=[[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(), image_weights(guide, cell.groups, spp))],
+        method_seed=mseed, effective=tracer.effective(), method_config=dict(overrides),
+        # the guide's own counters (steps, skipped steps, zeroed gradients, ...), so they reach the results
+        guide_summary=guide.summary())
     return row, cell.conv, final
-
-
-def _json_number(x):
-    """Counters a guide reports as NumPy or torch scalars."""
-    return x.item() if hasattr(x, "item") else str(x)
 
 
 def learn_from_pass(guide, res):
@@ -344,6 +333,7 @@ def combined_image(guide, groups: dict, total, spp: int):
 
 
 def cell_line(scene: str, label: str, seed: int, row: dict) -> str:
+    """The console line of a finished cell (``row``: its flat row, or the fields it shows)."""
     flag = "" if row["status"] == "ok" else f" [{row['status']}]"
     return (f"  {scene:<14s} {label:<10s} seed {seed}: relMSE {row['relmse']:.4g}{flag}, "
             f"{row['spp']} spp, {row['seconds']:.1f} s")

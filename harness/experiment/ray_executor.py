@@ -73,7 +73,8 @@ def _cell_task(exp, spec, m, run, seed, key, out, reference, threads):
     ref, ref_meta = reference
     row, conv, image = cell.run_cell(exp, scene, ref, m, seed, warmup=_WORKER_WARMUP)
     node = f"{store.node_name()} ({ray.get_runtime_context().get_node_id()[:8]})"
-    store.store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, provenance.provenance(), node=node)
+    row = store.store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, provenance.provenance(),
+                           node=node)
     return {"scene": desc["name"], "label": m.label, "seed": seed, "row": {k: row[k] for k in
             ("relmse", "status", "spp", "seconds")}, "node": node}
 

@@ -12,9 +12,9 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
 
 from harness.errors import UserError
+from harness.experiment.row import CellId, CellRow
 from harness.files import TMP_PREFIX, write_atomic, write_exr
 
 
@@ -75,16 +75,18 @@ def node_name() -> str:
     return socket.gethostname()
 
 
-def store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, prov, node: str | None = None) -> None:
-    """Complete a cell's row with its provenance and write its image, snapshots and (last: the commit
-    point of the cell) its JSON file, each atomically."""
-    row.update(experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
-               seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
-               ref_spp=ref_meta.get("spp"), ref_floor=ref_meta.get("floor_relmse", float("nan")),
-               cell=key, commit=prov["git"]["commit"], dirty=prov["git"]["dirty"],
-               variant=prov["variant"], device=prov["device"], mitsuba=prov["mitsuba"], drjit=prov["drjit"],
-               python=prov["python"], node=node or node_name(), executor=exp.executor.get("type", "local"),
-               date=time.strftime("%Y-%m-%dT%H:%M:%S"))
+def store_cell(out, exp, desc, m, run, seed, key, result: CellRow, conv, image, ref_meta, prov,
+               node: str | None = None) -> dict:
+    """Write a finished cell: its image, snapshots and (last: the commit point of the cell) its JSON
+    file, each atomically; the row is the cell's result with where and on what it ran
+    (:class:`CellId`). Returns that flat row."""
+    ident = CellId(cell=key, experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
+                   seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
+                   ref_spp=ref_meta.get("spp"), ref_floor=ref_meta.get("floor_relmse", float("nan")),
+                   commit=prov["git"]["commit"], dirty=prov["git"]["dirty"], variant=prov["variant"],
+                   device=prov["device"], mitsuba=prov["mitsuba"], drjit=prov["drjit"], python=prov["python"],
+                   node=node or node_name(), executor=exp.executor.get("type", "local"))
+    row = {**result.flat(), **ident.flat()}
     write_exr(os.path.join(out, "images", f"{desc['name']}_{m.label}_seed{seed}.exr"), image,
               {"cell": key, "scene": desc["name"], "method": m.label, "seed": seed, "spp": row["spp"]})
     for c in conv:
@@ -93,6 +95,7 @@ def store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, pr
             write_exr(os.path.join(out, "images", "snapshots", f"{desc['name']}_{m.label}_seed{seed}_spp{c['spp']}.exr"),
                       snapshot, {"cell": key, "spp": c["spp"], "seconds": c["seconds"]})
     write_atomic(os.path.join(out, "cells", f"{key}.json"), json.dumps({"row": row, "convergence": conv}))
+    return row
 
 
 def cell_done(out: str, key: str) -> bool:

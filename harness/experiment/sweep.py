@@ -126,7 +126,7 @@ def _sweep(exp, out: str, quiet: bool, loaded) -> str:
             inner.refresh()
         row, conv, image = run_cell(exp, scene, ref, m, seed, progress=progress, warmup=warmup)
         inner.close()
-        store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, prov)
+        row = store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, prov)
         bar.update(1)
         if not quiet:
             tqdm.write(cell_line(desc["name"], m.label, seed, row), file=sys.stderr)

@@ -62,8 +62,8 @@ def test_same_seed_reproduces_a_cell_and_the_seed_is_stored(tmp_path, box, make_
     # the film's atomic adds are not order-deterministic: equal to float tolerance, not bitwise
     assert np.allclose(img0, img1, rtol=1e-5, atol=1e-7)
     assert not np.allclose(img0, img2, rtol=1e-3, atol=1e-5)
-    assert row0["method_seed"] == row1["method_seed"] == seeds.method_seed(5) != row2["method_seed"]
-    assert json.loads(row0["method_config"]) == {}  # the user's overrides, the seed beside them
+    assert row0.method_seed == row1.method_seed == seeds.method_seed(5) != row2.method_seed
+    assert row0.method_config == {}  # the user's overrides, the seed beside them
 
 
 def test_cell_key_changes_with_the_seed(tmp_path, make_experiment):
@@ -163,15 +163,15 @@ def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s,
     misses = []
     for seed in (2, 3):
         row, conv, image = cell.run_cell(exp, scene, ref, spec, seed=seed)
-        log = json.loads(row["pass_log"])
+        log = row.pass_log
         one_spp = max([dt for t, s, dt in log if s == 1] or [0.0])
-        if abs(row["seconds"] - budget) <= max(0.02 * budget, one_spp) + 0.05:
+        if abs(row.seconds - budget) <= max(0.02 * budget, one_spp) + 0.05:
             break
-        misses.append((row["seconds"], log))
+        misses.append((row.seconds, log))
     assert len(misses) < 2, misses
-    assert abs(row["training_share_time"] - 0.3) <= 0.05 + 0.05 / budget, (row["training_share_time"], log)
-    assert row["budget_error"] == pytest.approx(row["seconds"] / budget - 1)
-    assert sum(s for _, s, _ in log) == row["spp"] and row["training_passes"] == sum(t for t, _, _ in log)
+    assert abs(row.training_share_time - 0.3) <= 0.05 + 0.05 / budget, (row.training_share_time, log)
+    assert row.budget_error == pytest.approx(row.seconds / budget - 1)
+    assert sum(s for _, s, _ in log) == row.spp and row.training_passes == sum(t for t, _, _ in log)
     assert log[0][:2] == [1, 1]  # the training phase starts with a 1-spp probe
     assert np.all(np.isfinite(image))
     # default snapshots: 10 log-spaced times; a checkpoint is taken at the end of the pass that
@@ -179,7 +179,7 @@ def test_cells_meet_their_time_budget_and_training_share(tmp_path, box, query_s,
     # all: how many rows depends on pass times, every checkpoint within the run has its row
     times = [r["seconds"] for r in conv]
     assert len(exp.checkpoints_seconds) == 10 and len(conv) >= 4 and times == sorted(times)
-    assert all(any(c <= t for t in times) for c in exp.checkpoints_seconds if c <= row["seconds"])
+    assert all(any(c <= t for t in times) for c in exp.checkpoints_seconds if c <= row.seconds)
 
 
 def _kernels(fn):
@@ -228,8 +228,8 @@ def test_a_second_seed_reuses_the_warm_up_and_no_cell_needs_a_new_kernel(tmp_pat
         # pass kept exactly one record gathers it in such a kernel (guide batches are padded to two
         # lanes; a record cannot be duplicated), which may happen in any pass
         new = [(h["size"], h["operation_count"]) for k, h in history.items() if k not in warm and h["size"] > 2]
-        assert not new, (seed, new, row["pass_log"])
-        assert row["status"] == "ok" and np.all(np.isfinite(image))
+        assert not new, (seed, new, row.pass_log)
+        assert row.status == "ok" and np.all(np.isfinite(image))
     assert len(ran) == 1
     other = config.MethodSpec("ppg-nearest", "ppg", {"spatial_filter": "nearest"})   # another config warms up
     cell.run_cell(exp, scene, ref, other, seed=1, warmup=warmup)
@@ -250,7 +250,7 @@ def test_kernels_compiled_inside_a_cell_are_counted_as_dr_jit_records_them(tmp_p
     warmup = cell.Warmup()
     warmup.ensure(scene, *_cell_warm_up_args(exp, spec))
     row, _, _ = cell.run_cell(exp, scene, ref, spec, seed=1, warmup=warmup)
-    assert row["kernels_compiled"] == 0
+    assert row.kernels_compiled == 0
     rng = np.random.default_rng()
     real = cell.new_tracer
 
@@ -266,7 +266,7 @@ def test_kernels_compiled_inside_a_cell_are_counted_as_dr_jit_records_them(tmp_p
         return seed, tracer
     monkeypatch.setattr(cell, "new_tracer", new_tracer)
     (row, _, _), _, compiled = _kernels(lambda: cell.run_cell(exp, scene, ref, spec, seed=2, warmup=warmup))
-    assert row["passes"] == 4 and row["kernels_compiled"] == compiled == 4
+    assert row.passes == 4 and row.kernels_compiled == compiled == 4
 
 
 def test_kernel_cache_counts_only_new_names(tmp_path, monkeypatch):
@@ -339,8 +339,8 @@ def test_nan_injecting_guide_loses_a_known_share_of_samples(tmp_path, box, make_
     row, _, image = cell.run_cell(exp, scene, ref, spec, seed=1)
     samples = 16 * 16 * 16
     # at least the first vertex of (nearly) every bad lane counts; at most one count per bounce
-    assert 0.9 * samples / n <= row["n_nonfinite_samples"] <= 6 * samples / n
-    assert np.all(np.isfinite(image)) and row["status"] == "ok"
+    assert 0.9 * samples / n <= row.n_nonfinite_samples <= 6 * samples / n
+    assert np.all(np.isfinite(image)) and row.status == "ok"
 
 
 def test_lost_samples_reach_the_table_and_the_ranking(tmp_path, make_experiment):

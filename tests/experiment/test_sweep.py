@@ -115,14 +115,14 @@ def test_spp_schedule_training_passes_and_equal_weight(tmp_path):
     ref = _ref(scene)
     spec = config.MethodSpec(label="noop", method="helpers.guides:NoopTrainingGuide", config={})
     row, conv, image = cell.run_cell(exp, scene, ref, spec, seed=3)
-    assert row["passes"] == 12 and row["training_passes"] == 4 and row["spp"] == 24  # round(0.33 * 12)
-    assert abs(row["training_share_realised"] - 4 / 12) < 1e-12
+    assert row.passes == 12 and row.training_passes == 4 and row.spp == 24  # round(0.33 * 12)
+    assert abs(row.training_share_realised - 4 / 12) < 1e-12
     assert [c["spp"] for c in conv] == [4, 12, 24]
     # training passes sample like PT, so the equal-weight image equals PT's over the same pass seeds
     pt = cell.run_cell(exp, scene, ref, config.MethodSpec("pt", "pt", {}), seed=3)[2]
     assert np.allclose(image, pt, rtol=1e-4, atol=1e-6)
-    assert row["seconds"] >= row["seconds_tracing"] > 0 and row["seconds_training"] >= 0
-    assert json.loads(row["effective"])["mitsuba_max_depth"] == 7
+    assert row.seconds >= row.seconds_tracing > 0 and row.seconds_training >= 0
+    assert row.effective["mitsuba_max_depth"] == 7
 
 
 def test_learning_guide_updates_only_during_training_and_time_budget(tmp_path):
@@ -131,9 +131,9 @@ def test_learning_guide_updates_only_during_training_and_time_budget(tmp_path):
     scene, _ = loading.load("cornell-box", 16, 16)
     spec = config.MethodSpec(label="lobe", method="helpers.guides:LearnedLobeGuide", config={"alpha": 0.5})
     row, conv, image = cell.run_cell(exp, scene, _ref(scene), spec, seed=1)
-    assert abs(row["seconds"] - 1.5) < 0.1 and row["spp"] == sum(s for _, s, _ in json.loads(row["pass_log"]))
-    assert 0 < row["training_passes"] < row["passes"]
-    assert abs(row["training_share_time"] - 0.3) < 0.1  # exactness: tests/experiment/test_runs.py
+    assert abs(row.seconds - 1.5) < 0.1 and row.spp == sum(s for _, s, _ in row.pass_log)
+    assert 0 < row.training_passes < row.passes
+    assert abs(row.training_share_time - 0.3) < 0.1  # exactness: tests/experiment/test_runs.py
     assert np.all(np.isfinite(image)) and conv[0]["seconds"] >= 0.5
 
 

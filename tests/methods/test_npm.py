@@ -380,8 +380,6 @@ def test_grid_rows_without_gradient_keep_value_moments_and_step_count():
 def test_guide_counters_reach_the_cell_row(tmp_path):
     """A cell's row carries the guide's own counters (steps, dropped records, zeroed and clamped
     gradients), so a run that lost training data says so in the results."""
-    import json
-
     from harness.experiment import cell, config
     path = tmp_path / "npm-row.yaml"
     path.write_text("name: npm-row\nscenes: [furnace]\nmethods: [npm]\nbudget: {spp: 16}\nspp_per_pass: 4\n"
@@ -390,7 +388,7 @@ def test_guide_counters_reach_the_cell_row(tmp_path):
     scene, _ = loading.load("furnace", 8, 8)
     ref = np.full((8, 8, 3), loading.furnace_expected(6), np.float32)
     row, _, _ = cell.run_cell(exp, scene, ref, exp.methods[0], 0)
-    summary = json.loads(row["guide_summary"])
+    summary = row.guide_summary
     for key in ("steps", "dropped_records", "gradients_zeroed", "gradients_clamped", "skipped_nonfinite_steps"):
         assert key in summary, key
     assert summary["passes"] == 1 and summary["bsdf_fraction"] == 0.5

@@ -2,7 +2,6 @@
 tracer's per-pixel sample moments they rely on."""
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest
@@ -48,7 +47,7 @@ def test_combination_weights():
 
 
 def test_tracer_pixel_moments_match_the_box_filtered_image():
-    from loading.cornell import cornell_box
+    from scenes.cornell import cornell_box
     d = cornell_box(mi, 12, 8)
     d["sensor"]["film"]["rfilter"] = {"type": "box"}
     t = Tracer(mi.load_dict(d), TracerConfig(), PathTracing())
@@ -97,11 +96,11 @@ def test_runner_weights_groups_as_the_guide_says(tmp_path, guide):
     ref = render_native(scene, 7, 64, progress=False)
     spec = config.MethodSpec(label="g", method=f"test_ppg_combination:{guide}", config={})
     row, conv, image = cell.run_cell(exp, scene, ref, spec, seed=3)
-    assert row["passes"] == 12 and row["training_passes"] == 4
+    assert row.passes == 12 and row.training_passes == 4
     # the passes sample like PT, so each group's mean is a mean of PT passes with the same seeds
     pt = Tracer(scene, TracerConfig(compaction="off"), PathTracing())
     passes = np.stack([pt.render_pass(2, seeds.pass_seed(3, i)).image for i in range(12)]).astype(np.float64)
-    groups = json.loads(row["image_groups"])
+    groups = row.image_groups
     assert [(k, n) for k, n, _ in groups] == [("0", 4), ("1", 4), ("render", 16)]
     w = np.array([g[2] for g in groups])
     expected = w[0] * passes[:2].mean(0) + w[1] * passes[2:4].mean(0) + w[2] * passes[4:].mean(0)
@@ -137,13 +136,13 @@ def test_ppg_and_vapg_combinations_through_the_runner(tmp_path, method, cfg):
     from harness.experiment.reference import render_native
     ref = render_native(scene, 7, 64, progress=False)
     row, conv, image = cell.run_cell(exp, scene, ref, config.MethodSpec(method, method, cfg), seed=2)
-    groups = json.loads(row["image_groups"])
+    groups = row.image_groups
     # 24 passes, 8 training: iterations 0 (1 pass), 1 (2), 2 (4), 3 (1, unfinished), then the render passes
     assert [(k, n) for k, n, _ in groups] == [("0", 2), ("1", 4), ("2", 8), ("3", 2), ("render", 32)]
     w = np.array([g[2] for g in groups])
-    assert np.isclose(w.sum(), 1) and np.all(np.isfinite(image)) and row["status"] == "ok"
+    assert np.isclose(w.sum(), 1) and np.all(np.isfinite(image)) and row.status == "ok"
     if cfg["combination"] == "discard":
         assert list(w) == [0, 0, 0, 0, 1]
     else:
         assert w[0] == 0 and np.all(w[1:] > 0) and w[-1] == w.max()   # the last 4, the big final group first
-    assert row["relmse"] < 1.0
+    assert row.relmse < 1.0
