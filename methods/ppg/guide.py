@@ -380,6 +380,12 @@ class PPG(Guide):
                 "bytes_selection": int(sum(getattr(self.selection, k).nbytes for k in SelectionAdam.FIELDS)),
                 "build_ms": [round(1e3 * s, 2) for s in self.build_seconds]}
 
+    def memory(self) -> dict:
+        """Host bytes of the S-tree, the sampling and building D-tree forests and the learned selection's
+        state (the device copies the kernels read are the same arrays' size again)."""
+        s = self.summary()
+        return {"stree": s["bytes_stree"], "dtrees": s["bytes_dtrees"], "selection": s["bytes_selection"]}
+
     # ---- guiding (pure Dr.Jit: runs inside the tracer's megakernel) --------------------------------------------
     def _alpha_at(self, tree, active):
         import drjit as dr

@@ -20,6 +20,7 @@ from harness.render.tracer import Tracer, TracerConfig  # noqa: E402
 import methods  # noqa: E402
 from methods import df  # noqa: E402
 from methods.base import ConfigError, Records  # noqa: E402
+from helpers import ROOT  # noqa: E402
 from helpers.stats import assert_unbiased, pass_stats  # noqa: E402
 
 mi = init()
@@ -87,7 +88,7 @@ def test_missing_torch_is_one_clear_line():
             "import methods\n"
             "try:\n    methods.create('df-l')\nexcept Exception as e:\n    print(type(e).__name__, '|', e)\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                          cwd=str(__import__("pathlib").Path(__file__).parents[1]))
+                          cwd=ROOT)   # the checkout: tests/methods would shadow the package
     out = proc.stdout.strip()
     assert out.startswith("ConfigError |") and "pip install torch==2.13.0" in out and "\n" not in out, out
 

@@ -115,7 +115,7 @@ def test_furnace_matches_analytic_value(events, nee, rr, guided):
     """Depth mapping and zero bias: with k scattering events the furnace pixel is Le·Σ_{i<=k} ρ^i."""
     s = scene("furnace", 16)
     cfg = TracerConfig(max_scattering_events=events, nee=nee, russian_roulette=rr, rr_depth=1)
-    guide = LobeGuide(alpha=0.5) if guided else None
+    guide = LobeGuide(alpha=0.5) if guided else PathTracing()
     img = passes(Tracer(s, cfg, guide), 8, 16)
     mean, se, _, _ = pass_stats(img, 4)
     expected = loading.furnace_expected(cfg.max_depth)
