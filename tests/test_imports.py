@@ -127,10 +127,30 @@ def test_layers_point_one_way():
     assert not wrong, "\n".join(wrong)
 
 
+def private_attributes(path: str, module: str, known: set) -> list[str]:
+    """``alias._name`` uses where ``alias`` is a project module this file imported."""
+    tree = ast.parse(open(path).read(), path)
+    aliases = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for a in node.names:
+                if f"{node.module}.{a.name}" in known:
+                    aliases[a.asname or a.name] = f"{node.module}.{a.name}"
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.asname and a.name in known:
+                    aliases[a.asname] = a.name
+    return [f"{module}:{node.lineno} reads {aliases[node.value.id]}.{node.attr}" for node in ast.walk(tree)
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in aliases
+            and node.attr.startswith("_") and not node.attr.startswith("__") and aliases[node.value.id] != module]
+
+
 def test_no_private_name_is_borrowed_from_another_module():
-    _, edges = graph()
+    mods, edges = graph()
     borrowed = [f"{m}:{line} takes {n} from {t}" for m, targets in edges.items()
                 for t, (names, line) in targets.items() for n in names if n.startswith("_") and n != "__version__"]
+    known = set(mods)
+    borrowed += [use for m, path in mods.items() for use in private_attributes(path, m, known)]
     assert not borrowed, "\n".join(borrowed)
 
 
@@ -139,6 +159,7 @@ def test_the_checker_sees_a_cycle_and_a_wrong_way_import(tmp_path):
     for rel, text in {"harness/__init__.py": "", "harness/render/__init__.py": "", "harness/report/__init__.py": "",
                       "harness/render/a.py": "def f():\n    from harness.report import b\n",
                       "harness/report/b.py": "from harness.render import a\nfrom harness.render.a import _x\n",
+                      "harness/report/c.py": "from harness.render import a\nprint(a._y)\n",
                       "methods/__init__.py": "", "scenes/__init__.py": ""}.items():
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_text(text)
@@ -147,6 +168,9 @@ def test_the_checker_sees_a_cycle_and_a_wrong_way_import(tmp_path):
     try:
         _, edges = graph()
         assert "harness.report.b" in edges["harness.render.a"] and "harness.render.a" in edges["harness.report.b"]
+        mods = modules()
+        assert private_attributes(mods["harness.report.c"], "harness.report.c", set(mods)) == \
+            ["harness.report.c:2 reads harness.render.a._y"]
         for check in (test_no_module_imports_itself_through_others, test_layers_point_one_way,
                       test_no_private_name_is_borrowed_from_another_module):
             try:
