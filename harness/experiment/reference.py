@@ -61,25 +61,46 @@ def get_reference(scene_spec: str, width: int | None = None, height: int | None 
         raise UserError(f"max_depth must be -1 or >= 1, got {max_depth}")
     if scene is None:
         scene, desc = loading.load(scene_spec, width, height)
-    film = scene.sensors()[0].film()
-    width, height = (int(v) for v in film.crop_size())
-    key = reference_key(desc, width, height, max_depth)
-    path = reference_path(desc["name"], width, height, max_depth, folder)
-    status = "rendered"
-    if os.path.exists(path):
-        try:
-            image, meta = read_exr(path)
-            if _matches(meta, key, spp):
-                return image, meta, "reused"
-        except Exception:  # an unreadable file is as stale as a mismatched one
-            pass
-        status = "replaced"
-    image, floor, half = render_halves(scene, max_depth, spp, progress=progress, label=f"reference {desc['name']}")
-    meta = dict(key, spp=2 * half, spp_halves=[half, half], half_seed_offsets=list(HALF_SEED_OFFSETS),
-                floor_relmse=floor, scene=desc["name"], date=time.strftime("%Y-%m-%dT%H:%M:%S"),
-                mitsuba=provenance.provenance()["mitsuba"])
-    write_exr(path, image, meta)
+    found, status = cached_reference(scene, desc, max_depth, spp, folder)
+    if found is not None:
+        return found[0], found[1], status
+    image, meta = render_reference(scene, desc, max_depth, spp, progress=progress)
+    store_reference(scene, desc, max_depth, image, meta, folder)
     return image, meta, status
+
+
+def cached_reference(scene, desc, max_depth: int, spp: int, folder: str = DEFAULT_DIR):
+    """((image, metadata) of a matching cached reference with at least ``spp``, or None; the status a
+    render would have: 'rendered' where there is no file, 'replaced' where it is stale or unreadable)."""
+    width, height = (int(v) for v in scene.sensors()[0].film().crop_size())
+    path = reference_path(desc["name"], width, height, max_depth, folder)
+    if not os.path.exists(path):
+        return None, "rendered"
+    try:
+        image, meta = read_exr(path)
+        if _matches(meta, reference_key(desc, width, height, max_depth), spp):
+            return (image, meta), "reused"
+    except Exception:  # noqa: BLE001 - an unreadable file is as stale as a mismatched one
+        pass
+    return None, "replaced"
+
+
+def render_reference(scene, desc, max_depth: int, spp: int, progress: bool = False) -> tuple[np.ndarray, dict]:
+    """(image, metadata) of a new reference, written nowhere (a cluster worker renders it for the driver)."""
+    width, height = (int(v) for v in scene.sensors()[0].film().crop_size())
+    image, floor, half = render_halves(scene, max_depth, spp, progress=progress, label=f"reference {desc['name']}")
+    meta = dict(reference_key(desc, width, height, max_depth), spp=2 * half, spp_halves=[half, half],
+                half_seed_offsets=list(HALF_SEED_OFFSETS), floor_relmse=floor, scene=desc["name"],
+                date=time.strftime("%Y-%m-%dT%H:%M:%S"), mitsuba=provenance.provenance()["mitsuba"])
+    return image, meta
+
+
+def store_reference(scene, desc, max_depth: int, image, meta: dict, folder: str = DEFAULT_DIR) -> str:
+    """Write a reference into the cache (atomically); returns its path."""
+    width, height = (int(v) for v in scene.sensors()[0].film().crop_size())
+    path = reference_path(desc["name"], width, height, max_depth, folder)
+    write_exr(path, image, meta)
+    return path
 
 
 def render_halves(scene, max_depth: int, spp: int, progress: bool = True,

@@ -114,3 +114,126 @@ def test_executor_in_the_config_is_validated_and_not_part_of_the_key(tmp_path):
     from harness.errors import UserError
     with pytest.raises(UserError, match="unknown executor 'slurm'"):
         config.load(str(tmp_path / "c.yaml"))
+
+
+def test_tasks_get_no_results_path_and_the_code_travels_with_the_job():
+    """No shared file system: a task's arguments name no folder (the driver stores every cell and every
+    rendered reference), and the workers import the checkout as Ray's working directory, with the
+    driver's import paths inside it made relative to it."""
+    import inspect
+
+    from harness.experiment import ray_executor
+    for task in (ray_executor._cell_task, ray_executor._reference_task):
+        params = set(inspect.signature(task).parameters)
+        assert not params & {"out", "folder", "path", "results"}, (task.__name__, params)
+    env = ray_executor.runtime_env(ROOT)
+    assert env["working_dir"] == ROOT and {".git", ".venv", "results"} <= set(env["excludes"])
+    entries = env["env_vars"]["PYTHONPATH"].split(os.pathsep)
+    assert "tests" in entries and not any(os.path.isabs(e) for e in entries)
+    inside = os.path.join(ROOT, "scenes", "x.xml")
+    assert ray_executor.portable_path(inside) == os.path.join("scenes", "x.xml")
+    assert ray_executor.portable_path("door") == "door" and ray_executor.portable_path("/elsewhere/s.xml") == "/elsewhere/s.xml"
+
+
+@needs_ray
+def test_a_worker_killed_mid_cell_is_retried_and_every_cell_is_stored_once(tmp_path):
+    """SIGKILL of the worker process while it runs a cell: Ray starts the task again, the sweep finishes
+    with every cell exactly once, equal to the local executor's, and the driver names the retried cell."""
+    kill_dir = tmp_path / "kill"
+    kill_dir.mkdir()
+    extra = ', {method: "helpers.guides:KilledOnceGuide", label: killed}'
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(SWEEP.format(extra=extra).replace("methods: [pt, ppg", "methods: [pt"))
+    out = tmp_path / "ray"
+    env = dict(_env(), GUIDING_TEST_KILL_DIR=str(kill_dir))
+    p = subprocess.Popen([sys.executable, "-m", "harness", "run", str(cfg), "--out", str(out), "--quiet",
+                          "--no-report", "--executor", "ray"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and not list(kill_dir.glob("pid-*")) and p.poll() is None:
+        time.sleep(0.2)
+    pids = [int(f.name.split("-")[1]) for f in kill_dir.glob("pid-*")]
+    assert pids and p.poll() is None, "no cell waited to be killed"
+    (kill_dir / "killed").write_text("")       # the retry must not wait again
+    os.kill(pids[0], signal.SIGKILL)
+    _, stderr = p.communicate(timeout=900)
+    assert p.returncode == 0, stderr[-2000:]
+    assert "started again" in stderr and "killed seed" in stderr, stderr[-2000:]
+    cells = _cells(out)
+    import pandas as pd
+    runs = pd.read_csv(out / "runs.csv")
+    assert len(cells) == 4 and len(runs) == 4 and not runs.cell.duplicated().any()
+    local_cfg = tmp_path / "local.yaml"
+    local_cfg.write_text(cfg.read_text())
+    sweep.run_experiment(config.load(str(local_cfg)), str(tmp_path / "local"), quiet=True)
+    local = _cells(tmp_path / "local")
+    assert set(local) == set(cells)
+    for key, row in local.items():
+        assert np.isclose(cells[key]["relmse"], row["relmse"], rtol=1e-3), (row["method"], row["seed"])
+
+
+@needs_ray
+def test_a_node_removed_mid_sweep_leaves_every_cell_stored_once(tmp_path, monkeypatch):
+    """A local multi-node cluster (Ray's test cluster: two raylets on this machine, each its own node):
+    the second node is removed while its cells run; they are started again on the head node, and the
+    sweep ends with every cell exactly once, equal to the local executor's."""
+    from ray.cluster_utils import Cluster
+    kill_dir = tmp_path / "kill"
+    kill_dir.mkdir()
+    monkeypatch.setenv("GUIDING_TEST_KILL_DIR", str(kill_dir))   # the raylets' workers inherit it
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        worker_node = cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        extra = ', {method: "helpers.guides:KilledOnceGuide", label: killed}'
+        cfg = tmp_path / "sweep.yaml"
+        cfg.write_text(SWEEP.format(extra=extra).replace("methods: [pt, ppg", "methods: [pt"))
+        out = tmp_path / "ray"
+        env = dict(_env(), GUIDING_TEST_KILL_DIR=str(kill_dir), RAY_ADDRESS=cluster.address)
+        p = subprocess.Popen([sys.executable, "-m", "harness", "run", str(cfg), "--out", str(out), "--quiet",
+                              "--no-report", "--executor", "ray"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+        deadline = time.time() + 600
+        while time.time() < deadline and len(list(kill_dir.glob("pid-*"))) < 2 and p.poll() is None:
+            time.sleep(0.2)     # both nodes are inside a killed-guide cell: one of them is the worker node's
+        assert p.poll() is None and len(list(kill_dir.glob("pid-*"))) == 2, "the cells did not reach both nodes"
+        (kill_dir / "killed").write_text("")
+        cluster.remove_node(worker_node)      # its raylet and workers die with the cell they ran
+        for f in kill_dir.glob("pid-*"):      # the head node's waiting cell: killed too, so both retry
+            try:
+                os.kill(int(f.name.split("-")[1]), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        _, stderr = p.communicate(timeout=900)
+        assert p.returncode == 0, stderr[-2000:]
+        assert "started again" in stderr, stderr[-2000:]
+    finally:
+        cluster.shutdown()
+    cells = _cells(out)
+    local_cfg = tmp_path / "local.yaml"
+    local_cfg.write_text(cfg.read_text())
+    sweep.run_experiment(config.load(str(local_cfg)), str(tmp_path / "local"), quiet=True)
+    local = _cells(tmp_path / "local")
+    assert set(local) == set(cells) and len(cells) == 4
+    for key, row in local.items():
+        assert np.isclose(cells[key]["relmse"], row["relmse"], rtol=1e-3), (row["method"], row["seed"])
+
+
+def test_timed_cells_reserve_a_whole_node_and_spp_cells_pack(tmp_path):
+    """Under a time budget a cell reserves the smallest node's CPUs (no two timed cells share a node);
+    under an spp budget one CPU; an explicit ``cpus_per_cell`` wins."""
+    from harness.experiment import ray_executor
+
+    class FakeRay:
+        @staticmethod
+        def nodes():
+            return [{"Alive": True, "Resources": {"CPU": 8.0}}, {"Alive": True, "Resources": {"CPU": 4.0}},
+                    {"Alive": False, "Resources": {"CPU": 2.0}}]
+    base = SWEEP.format(extra="")
+    (tmp_path / "spp.yaml").write_text(base)
+    (tmp_path / "time.yaml").write_text(base.replace("budget: {spp: 16}", "budget: {seconds: 2}"))
+    (tmp_path / "fixed.yaml").write_text(base.replace("budget: {spp: 16}", "budget: {seconds: 2}")
+                                         + "executor: {type: ray, cpus_per_cell: 2}\n")
+    cpus = {name: ray_executor.cpus_per_cell(FakeRay, config.load(str(tmp_path / f"{name}.yaml")))
+            for name in ("spp", "time", "fixed")}
+    assert cpus == {"spp": 1, "time": 4, "fixed": 2}

@@ -241,3 +241,18 @@ class RaisingGuide(NoopTrainingGuide):
 
     def update(self, records):
         raise RuntimeError("this guide always fails")
+
+
+class KilledOnceGuide(NoopTrainingGuide):
+    """Trains like NoopTrainingGuide, except that while ``$GUIDING_TEST_KILL_DIR`` holds no file
+    ``killed`` its first update writes ``pid-<its pid>`` there and waits to be killed (the Ray
+    executor's dying-worker test); once the marker exists it never waits."""
+
+    def update(self, records):
+        import os
+        import time
+        folder = os.environ.get("GUIDING_TEST_KILL_DIR")
+        if folder and not os.path.exists(os.path.join(folder, "killed")):
+            open(os.path.join(folder, f"pid-{os.getpid()}"), "w").close()
+            time.sleep(120)
+        return super().update(records)
