@@ -130,6 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
     rep.add_argument("folder")
 
+    gc = sub.add_parser("gpu-check", help="the gpu-marked tests and the benchmarks on cuda_ad_rgb, into one folder "
+                        "(one error line without a CUDA device)")
+    gc.add_argument("--out", default="results/gpu-check")
+    gc.add_argument("--budget", type=float, default=480.0, help="seconds for all steps together (default 8 minutes)")
     th = sub.add_parser("thresholds", help="derive CI relMSE thresholds from several seeds of a config")
     th.add_argument("config")
     th.add_argument("--seeds", type=_positive("--seeds"), default=6)
@@ -145,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.command == "gpu-check":   # before any variant is chosen: it needs cuda_ad_rgb or nothing
+            from harness.checks import gpu
+            return gpu.run(args.out, args.budget)
         from harness.render import backend
         backend.init(args.variant)
         if args.command == "reference":

@@ -92,3 +92,13 @@ def test_bench_method_reports_throughput_rows():
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     assert [r["queries"] for r in result["rows"]] == [2 ** k for k in range(14, 19)]
     assert all(r["mqps"] > 0 for r in result["rows"]) and result["host_state_mb"] > 0
+
+
+def test_gpu_check_without_cuda_is_one_line_and_writes_nothing(tmp_path):
+    """On a machine without a CUDA device (CI, this suite's machines) ``gpu-check`` stops before any step."""
+    from harness.render import backend
+    if backend.cuda_available():
+        pytest.skip("this machine has a CUDA device: gpu-check would run (make gpu-check)")
+    out = tmp_path / "gpu"
+    assert_one_line_error(run("gpu-check", "--out", str(out)), "gpu-check needs a CUDA device")
+    assert not out.exists()
