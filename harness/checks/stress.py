@@ -27,7 +27,9 @@ that sees every surface at a grazing angle. Each must finish without an exceptio
 image, and (where the native reference is not black) unbiased: its image mean within
 :data:`Z_MAX` standard errors of the native reference's, the error estimated from the per-pixel
 differences (pixels are independent given the guide, and each pass is unbiased given the guide
-before it, so the mean's variance is the pixel variance over the pixel count).
+before it, so the mean's variance is the pixel variance over the pixel count). Every case has its own
+seed (:func:`case_seed`): the five cases of :data:`ROOM_UNDER_SCALING` render one room under a change
+of units, and with one seed their z-scores were one draw repeated, not five checks.
 
 Writes ``<out>/table.md`` and ``<out>/table.csv`` (method x case: ``pass`` or ``FAIL``, with the
 counts); ``--quick`` runs a subset (the fast test suite uses it). Methods that do not train (PT) have
@@ -56,6 +58,15 @@ UNUSABLE = {"nan", "inf", "zero-pdf"}  # no method can learn from these: each mu
 SCENE_CASES = ("no-emitter", "delta-only", "environment-only", "single-triangle", "light-1e-6", "light-1e6",
                "sun-1e-4sr", "tiny-light", "scale-1e-3", "scale-1e4", "far-from-origin", "grazing-camera")
 QUICK = ("nan-1%", "all-nan-pass", "zero-pdf-1%", "no-emitter", "light-1e6")
+#: the cases that render one room under a change of units (its light's scale, the scene's size or
+#: place): the same estimate were they drawn with one seed, so each case has its own (:func:`case_seed`)
+ROOM_UNDER_SCALING = ("light-1e-6", "light-1e6", "scale-1e-3", "scale-1e4", "far-from-origin")
+
+
+def case_seed(case: str) -> int:
+    """The run seed of a scene case's cell (its native reference is offset by it too): distinct per case,
+    so the five room-under-scaling cases are five independent draws, not one draw five times."""
+    return 3 + 101 * SCENE_CASES.index(case)
 Z_MAX = 3.0  # unbiasedness: |image mean - reference mean| within 3 standard errors
 
 
@@ -320,11 +331,12 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
         return Outcome(False, f"scene did not load: {exc}")
     exp = _tiny_experiment()
     spec = spec or config.MethodSpec(method, method, overrides or {})
+    seed = case_seed(case)
     if case not in _REFERENCES:  # one native reference per case, shared by every method
-        _REFERENCES[case] = render_native(scene, 7, 256, progress=False)
+        _REFERENCES[case] = render_native(scene, 7, 256, progress=False, seed_offset=(1 << 20) + 4096 * seed)
     ref = _REFERENCES[case]
     try:
-        row, _, image = cell.run_cell(exp, scene, ref, spec, seed=3)
+        row, _, image = cell.run_cell(exp, scene, ref, spec, seed=seed)
     except Exception as exc:  # noqa: BLE001 - a crash is the finding
         return Outcome(False, f"raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
     problems = []

@@ -70,3 +70,10 @@ def test_max_lr_case_uses_each_configs_ceiling_and_is_na_without_one():
     assert stress.record_case("ppg", "max-lr-long", long_passes=2).passed is None
     res = stress.record_case("npm", "max-lr-long", long_passes=3)
     assert res.passed and "lr 0.1" in res.detail, res.detail
+
+
+def test_every_scene_case_has_its_own_seed():
+    """The room-under-scaling cases are one scene: with one seed their z-scores were one draw."""
+    seeds = [stress.case_seed(c) for c in stress.SCENE_CASES]
+    assert len(set(seeds)) == len(seeds)
+    assert set(stress.ROOM_UNDER_SCALING) <= set(stress.SCENE_CASES)
