@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -31,6 +32,7 @@ height: 16
 metrics: {{reference_spp: 256}}
 """
 RAISING = ', {method: "helpers.guides:RaisingGuide", label: raising}'
+RAY_CLI = os.path.join(os.path.dirname(sys.executable), "ray")
 
 
 def _env():
@@ -237,3 +239,44 @@ def test_timed_cells_reserve_a_whole_node_and_spp_cells_pack(tmp_path):
     cpus = {name: ray_executor.cpus_per_cell(FakeRay, config.load(str(tmp_path / f"{name}.yaml")))
             for name in ("spp", "time", "fixed")}
     assert cpus == {"spp": 1, "time": 4, "fixed": 2}
+
+
+@needs_ray
+@pytest.mark.skipif(not sys.platform.startswith("linux") or os.geteuid() != 0 or not shutil.which("unshare"),
+                    reason="needs Linux mount namespaces (root and unshare) to hide the results folder from the workers")
+def test_a_sweep_runs_with_workers_that_cannot_write_the_results_folder(tmp_path):
+    """No shared file system, made real: the cluster's raylets (and so every worker) run in their own
+    mount namespace in which the results folder is mounted read-only, and the workers run the code
+    from Ray's copy of the checkout elsewhere; the driver, outside, stores every cell."""
+    out = tmp_path / "results"
+    out.mkdir()
+    import tempfile
+    temp = tempfile.mkdtemp(prefix="rt", dir="/tmp")   # short: Ray's socket paths must fit 107 bytes
+    port = 6400 + os.getpid() % 500
+    start = (f"mount --bind {out} {out} && mount -o remount,bind,ro {out} && "
+             f"{RAY_CLI} start --head --port {port} --num-cpus 2 "
+             f"--temp-dir {temp} --include-dashboard false --disable-usage-stats")
+    env = dict(_env(), RAY_ADDRESS="", GUIDING_TEST_RESULTS=str(out))   # the raylet's workers inherit it
+    proc = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", start], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    try:
+        extra = ', {method: "helpers.guides:WhereGuide", label: where}'
+        cfg = tmp_path / "sweep.yaml"
+        cfg.write_text(SWEEP.format(extra=extra).replace("methods: [pt, ppg", "methods: [pt"))
+        run = subprocess.run([sys.executable, "-m", "harness", "run", str(cfg), "--out", str(out / "sweep"),
+                              "--quiet", "--no-report", "--executor", "ray"], cwd=ROOT,
+                             env=dict(_env(), RAY_ADDRESS=f"127.0.0.1:{port}"), capture_output=True, text=True,
+                             timeout=900)
+        assert run.returncode == 0, run.stderr[-2000:]
+    finally:
+        subprocess.run([RAY_CLI, "stop", "--force"], env=env, capture_output=True, timeout=120)
+        shutil.rmtree(temp, ignore_errors=True)
+    cells = _cells(out / "sweep")
+    assert len(cells) == 4
+    import json
+    where = [json.loads(r["guide_summary"]) for r in cells.values() if r["method"] == "where"]
+    assert len(where) == 2
+    for w in where:
+        assert not w["results_writable"], w            # the worker could not have written a cell
+        assert not w["cwd"].startswith(ROOT), w         # it ran Ray's copy of the code, not the checkout

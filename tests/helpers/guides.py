@@ -256,3 +256,22 @@ class KilledOnceGuide(NoopTrainingGuide):
             open(os.path.join(folder, f"pid-{os.getpid()}"), "w").close()
             time.sleep(120)
         return super().update(records)
+
+
+class WhereGuide(NoopTrainingGuide):
+    """Reports where it ran in its summary (the row's ``guide_summary``): the process's working directory,
+    and whether ``$GUIDING_TEST_RESULTS`` (default: the driver's results folder of the Ray tests, passed
+    as the sweep's folder's parent) could be written from there."""
+
+    def summary(self) -> dict:
+        import os
+        import tempfile
+        folder = os.environ.get("GUIDING_TEST_RESULTS", "")
+        try:
+            fd, path = tempfile.mkstemp(dir=folder)
+            os.close(fd)
+            os.unlink(path)
+            writable = True
+        except OSError:
+            writable = False
+        return {**super().summary(), "cwd": os.getcwd(), "results_writable": writable}
