@@ -326,7 +326,11 @@ def _validate_components(exp: Experiment, where: str) -> None:
     try:
         TracerConfig.from_dict(exp.tracer)
         for m in exp.methods:
-            methods.create(m.method, method_overrides(m, exp.method_defaults))
+            try:
+                methods.create(m.method, method_overrides(m, exp.method_defaults))
+            except ImportError as exc:   # a dependency of the method that this machine lacks
+                raise UserError(f"{where}: method '{m.label}' cannot be created here: "
+                                f"{type(exc).__name__}: {exc}") from None
     except (ConfigError, KeyError) as exc:
         raise UserError(f"{where}: {exc}") from None
     for scene, ref in exp.references.items():

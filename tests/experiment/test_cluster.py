@@ -280,3 +280,27 @@ def test_a_sweep_runs_with_workers_that_cannot_write_the_results_folder(tmp_path
     for w in where:
         assert not w["results_writable"], w            # the worker could not have written a cell
         assert not w["cwd"].startswith(ROOT), w         # it ran Ray's copy of the code, not the checkout
+
+
+@needs_ray
+def test_a_dependency_missing_on_the_workers_is_one_error_line_not_a_hang(tmp_path):
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(SWEEP.format(extra=', {method: "helpers.guides:MissingDependencyGuide", label: missing}')
+                   .replace("methods: [pt, ppg", "methods: [pt"))
+    t0 = time.time()
+    proc = _run(cfg, tmp_path / "ray", "--executor", "ray", timeout=300)
+    assert proc.returncode == 1 and time.time() - t0 < 300, proc.stderr[-2000:]
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "2 cell(s) failed" in errors[0] and "a_package_no_node_has" in errors[0], errors
+    assert "Traceback" not in proc.stderr
+    assert len(_cells(tmp_path / "ray")) == 2          # PT's cells finished and were stored
+
+
+def test_a_method_whose_dependency_is_missing_here_is_one_line_before_any_work(tmp_path):
+    cfg = tmp_path / "sweep.yaml"
+    cfg.write_text(SWEEP.format(extra=', {method: "helpers.guides:MissingDependencyGuide", label: missing, '
+                                      'config: {missing: always}}'))
+    proc = _run(cfg, tmp_path / "out")
+    assert robust.one_error_line(proc) == "", proc.stderr[-2000:]
+    assert "method 'missing' cannot be created here" in proc.stderr and "a_package_no_node_has" in proc.stderr
+    assert not (tmp_path / "out").exists()

@@ -275,3 +275,22 @@ class WhereGuide(NoopTrainingGuide):
         except OSError:
             writable = False
         return {**super().summary(), "cwd": os.getcwd(), "results_writable": writable}
+
+
+@dataclass(frozen=True)
+class MissingConfig(GuideConfig):
+    missing: str = "workers"      # where its dependency is missing: "workers" or "always"
+
+
+class MissingDependencyGuide(NoopTrainingGuide):
+    """A method whose dependency is missing where it is constructed: always with ``missing: always``;
+    with ``missing: workers`` only on a Ray worker (whose working directory is Ray's copy of the
+    checkout, without ``.git``), so the driver's config check passes and only the workers find out."""
+    Config = MissingConfig
+
+    def __init__(self, config=None, **overrides):
+        import importlib
+        import os
+        super().__init__(config, **overrides)
+        if self.config.missing == "always" or not os.path.isdir(os.path.join(os.getcwd(), ".git")):
+            importlib.import_module("a_package_no_node_has")
