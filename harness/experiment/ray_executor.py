@@ -134,7 +134,8 @@ def runtime_env(root: str) -> dict:
             rel = os.path.relpath(full, root)
             if rel not in inside:
                 inside.append(rel)
-    return {"working_dir": root, "excludes": [".git", ".venv", "results", "**/__pycache__", "*.exr", ".ray*"],
+    return {"working_dir": root, "excludes": [".git", ".venv", "results", "wheels", "**/__pycache__", "*.exr", "*.whl",
+                                            ".ray*"],
             "env_vars": {"PYTHONPATH": os.pathsep.join(inside)}}
 
 
