@@ -44,6 +44,19 @@ def test_pixel_estimate_options(cfg, expect):
     assert np.allclose(g._estimate, expect(img).reshape(-1, 3))
 
 
+def test_estimate_image_is_read_from_the_exr_file(tmp_path):
+    """``estimate_image``: the oracle I_px is the EXR's RGB (read by Mitsuba, so no method imports the
+    harness), plus the floor; the rendered passes' images are ignored."""
+    from harness.files import write_exr
+    oracle = np.random.default_rng(5).exponential(1.0, (2, 4, 3)).astype(np.float32)
+    path = tmp_path / "oracle.exr"
+    write_exr(str(path), oracle)
+    g = _guide(estimate_image=str(path), estimate_floor=0.01)
+    g.observe_pass(np.full((2, 4, 3), 7.0), 4)
+    g.update(records(1, np.ones((1, 3))))
+    assert np.allclose(g._estimate, oracle.astype(np.float64).reshape(-1, 3) + 0.01)
+
+
 def test_estimate_frames_last_uses_the_last_iteration_only():
     rng = np.random.default_rng(4)
     a, b, c = (rng.exponential(1.0, (2, 4, 3)) for _ in range(3))
