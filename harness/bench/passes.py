@@ -19,7 +19,7 @@ import numpy as np
 
 from harness.experiment import provenance
 from harness.bench import roofline
-from harness.experiment.cell import freeze_guide, learn_from_pass
+from harness.experiment.cell import freeze_guide, guide_bytes, learn_from_pass
 from harness.experiment.resources import release_memory
 
 
@@ -139,7 +139,7 @@ def bench_method(args) -> int:
     guide.end_training()
     updates.append(time.perf_counter() - t0)
     release_memory()
-    host_bytes = sum(v for v in guide.memory().values() if isinstance(v, (int, float)))   # the guide's own count
+    host_bytes = guide_bytes(guide)
     rng = np.random.default_rng(0)
     rows = []
     for log_n in range(14, 19):

@@ -74,8 +74,9 @@ def run(out: str, budget_seconds: float = 480.0) -> int:
             status = "ok" if done.returncode == 0 else f"failed (status {done.returncode})"
             text = done.stdout + ("\n--- stderr ---\n" + done.stderr if done.stderr.strip() else "")
         except subprocess.TimeoutExpired as exc:
-            status, text = f"timed out after {min(allowed, left):.0f} s", (exc.stdout or b"").decode(errors="replace") \
-                if isinstance(exc.stdout, bytes) else (exc.stdout or "")
+            out_so_far = exc.stdout or ""   # bytes on some Python versions even with text=True
+            status = f"timed out after {min(allowed, left):.0f} s"
+            text = out_so_far.decode(errors="replace") if isinstance(out_so_far, bytes) else out_so_far
         write_atomic(target, text)
         rows.append((name, status, time.perf_counter() - t0))
         print(f"gpu-check: {name}: {status} ({rows[-1][2]:.0f} s)", file=sys.stderr, flush=True)

@@ -126,8 +126,13 @@ def _end_training_phase_memory(guide, cell: _CellTally) -> None:
     reset_peak_rss()
 
 
+def guide_bytes(guide) -> int:
+    """The bytes a guide says it holds (``Guide.memory``, summed over its parts)."""
+    return int(sum(v for v in guide.memory().values() if isinstance(v, (int, float))))
+
+
 def _guide_mb(guide) -> float:
-    return float(sum(v for v in guide.memory().values() if isinstance(v, (int, float)))) / 2**20
+    return guide_bytes(guide) / 2**20
 
 
 def _run_pass(tracer, guide, cell: _CellTally, training: bool, pass_spp: int, run_seed: int):

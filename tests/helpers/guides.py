@@ -260,8 +260,7 @@ class KilledOnceGuide(NoopTrainingGuide):
 
 class WhereGuide(NoopTrainingGuide):
     """Reports where it ran in its summary (the row's ``guide_summary``): the process's working directory,
-    and whether ``$GUIDING_TEST_RESULTS`` (default: the driver's results folder of the Ray tests, passed
-    as the sweep's folder's parent) could be written from there."""
+    and whether the folder ``$GUIDING_TEST_RESULTS`` (the test's results folder) was writable from there."""
 
     def summary(self) -> dict:
         import os
