@@ -70,6 +70,14 @@ def read_exr(path: str) -> tuple[np.ndarray, dict]:
     return pixels[..., :3], (json.loads(meta) if isinstance(meta, str) else {})
 
 
+def read_exr_meta(path: str) -> dict:
+    """The metadata dict of an EXR written by :func:`write_exr`, from its header alone (no pixels read)."""
+    import OpenEXR
+    with OpenEXR.File(path, header_only=True) as f:
+        meta = f.header().get(META_KEY)
+    return json.loads(meta) if isinstance(meta, str) else {}
+
+
 # what a full disk, a read-only or revoked folder and a failing device raise on write
 WRITE_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT, errno.EFBIG, errno.EIO}
 

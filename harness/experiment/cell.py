@@ -50,13 +50,16 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None,
     overrides = config_mod.method_overrides(spec, exp.method_defaults)
     timed_budget = exp.budget_kind == "seconds"
 
+    started = time.perf_counter()
     (warmup or Warmup()).ensure(scene, tracer_cfg, spec.method, overrides, exp.spp_per_pass, timed_budget)
+    warmup_seconds = time.perf_counter() - started
 
     mseed, tracer = new_tracer(scene, tracer_cfg, spec.method, overrides, method_seed(seed))
     guide = tracer.guide
     trains = tracer.caps.trains
     reset_peak_rss()
-    cell = _CellTally(pending_spp=list(exp.checkpoints_spp), pending_sec=list(exp.checkpoints_seconds))
+    cell = _CellTally(pending_spp=list(exp.checkpoints_spp), pending_sec=list(exp.checkpoints_seconds),
+                      started=started, warmup_seconds=warmup_seconds)
     kernels_before = kernel_cache_files()
     schedule = Schedule(exp, timed_budget, trains)
     still_training = trains
@@ -89,6 +92,8 @@ class _CellTally:
     """What a cell has done so far: its clock and time split, passes, samples and image sums."""
     pending_spp: list                       # convergence checkpoints not reached yet
     pending_sec: list
+    started: float                          # perf_counter at the cell's start, warm-up included
+    warmup_seconds: float                   # the warm-up this cell ran (0: its configuration was warm)
     clock: Clock = dataclasses.field(default_factory=Clock)
     times: dict = dataclasses.field(default_factory=lambda: {"inference": 0.0, "training": 0.0, "cache": 0.0,
                                                              "training_phase": 0.0})
@@ -223,7 +228,8 @@ def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int
         image_groups=[[str(g.key), g.spp, w] for g, w in zip(cell.groups.values(), image_weights(guide, cell.groups, spp))],
         method_seed=mseed, effective=tracer.effective(), method_config=dict(overrides),
         # the guide's own counters (steps, skipped steps, zeroed gradients, ...), so they reach the results
-        guide_summary=guide.summary())
+        guide_summary=guide.summary(),
+        seconds_warmup=cell.warmup_seconds, seconds_wall=time.perf_counter() - cell.started)
     return row, cell.conv, final
 
 

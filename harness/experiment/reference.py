@@ -27,7 +27,7 @@ import numpy as np
 from harness.experiment import provenance
 from harness.render import backend, loading
 from harness.errors import UserError
-from harness.files import read_exr, write_exr
+from harness.files import read_exr, read_exr_meta, write_exr
 
 DEFAULT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "results", "references")
 PASS_SPP = 64
@@ -85,12 +85,28 @@ def cached_reference(scene, desc, max_depth: int, spp: int, folder: str = DEFAUL
     return None, "replaced"
 
 
+def reference_status(desc, width: int, height: int, max_depth: int, spp: int, folder: str = DEFAULT_DIR) -> str:
+    """What :func:`get_reference` would do for a scene, from the cached file's header alone (a dry run
+    reads no pixels and loads no scene): 'reused', 'rendered' (no file) or 'replaced' (stale, unreadable)."""
+    path = reference_path(desc["name"], width, height, max_depth, folder)
+    if not os.path.exists(path):
+        return "rendered"
+    try:
+        meta = read_exr_meta(path)
+    except Exception:  # noqa: BLE001 - an unreadable file is as stale as a mismatched one
+        return "replaced"
+    return "reused" if _matches(meta, reference_key(desc, width, height, max_depth), spp) else "replaced"
+
+
 def render_reference(scene, desc, max_depth: int, spp: int, progress: bool = False) -> tuple[np.ndarray, dict]:
     """(image, metadata) of a new reference, written nowhere (a cluster worker renders it for the driver)."""
     width, height = (int(v) for v in scene.sensors()[0].film().crop_size())
+    started = time.perf_counter()
     image, floor, half = render_halves(scene, max_depth, spp, progress=progress, label=f"reference {desc['name']}")
+    # its render time: the scene's native path rate, from which a dry run estimates the next reference
     meta = dict(reference_key(desc, width, height, max_depth), spp=2 * half, spp_halves=[half, half],
                 half_seed_offsets=list(HALF_SEED_OFFSETS), floor_relmse=floor, scene=desc["name"],
+                seconds=round(time.perf_counter() - started, 3),
                 date=time.strftime("%Y-%m-%dT%H:%M:%S"), mitsuba=provenance.provenance()["mitsuba"])
     return image, meta
 

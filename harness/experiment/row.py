@@ -51,6 +51,9 @@ class CellRow:
     effective: dict                          # the tracer settings in force (after scene analysis)
     method_config: dict                      # the method's overrides
     guide_summary: dict                      # the guide's own counters
+    # what it cost beyond its budget (a dry run's estimate of the cells still to run comes from these)
+    seconds_warmup: float                    # the warm-up it ran (none where the process had warmed up its configuration)
+    seconds_wall: float                      # start to final metrics: warm-up, passes, snapshots, FLIP
 
     @property
     def relmse(self) -> float:
@@ -93,6 +96,8 @@ class CellId:
     budget_kind: str
     budget: float
     training_fraction: float
+    width: int | None                        # the image's (None in a cell stored before they were)
+    height: int | None
     ref_spp: int | None
     ref_floor: float
     commit: str | None

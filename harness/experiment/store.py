@@ -82,6 +82,7 @@ def store_cell(out, exp, desc, m, run, seed, key, result: CellRow, conv, image, 
     (:class:`CellId`). Returns that flat row."""
     ident = CellId(cell=key, experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
                    seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
+                   width=int(image.shape[1]), height=int(image.shape[0]),
                    ref_spp=ref_meta.get("spp"), ref_floor=ref_meta.get("floor_relmse", float("nan")),
                    commit=prov["git"]["commit"], dirty=prov["git"]["dirty"], variant=prov["variant"],
                    device=prov["device"], mitsuba=prov["mitsuba"], drjit=prov["drjit"], python=prov["python"],

@@ -21,24 +21,38 @@ def test_exr_roundtrip_keeps_pixels_and_metadata(tmp_path):
 
 def test_reference_is_cached_reused_and_replaced_when_stale(tmp_path):
     folder = str(tmp_path)
-    img, meta, status = reference.get_reference("furnace", 8, 8, max_depth=3, spp=16, folder=folder, progress=False)
-    assert status == "rendered" and meta["spp"] == 16 and meta["max_depth"] == 3
+    desc = loading.describe("furnace", 8, 8)
+
+    def get(spp, max_depth=3):
+        """get_reference, after checking that a dry run's header-only look says what it will do."""
+        said = reference.reference_status(desc, 8, 8, max_depth, spp, folder)
+        img, meta, status = reference.get_reference("furnace", 8, 8, max_depth=max_depth, spp=spp, folder=folder,
+                                                    progress=False)
+        assert said == status
+        return img, meta, status
+
+    img, meta, status = get(16)
+    assert status == "rendered" and meta["spp"] == 16 and meta["max_depth"] == 3 and meta["seconds"] > 0
     assert abs(img.mean() - loading.furnace_expected(3)) < 0.05
     path = reference.reference_path("furnace", 8, 8, 3, folder)
     mtime = os.stat(path).st_mtime_ns
     # same key, fewer or equal spp asked: reused, file untouched
-    _, _, status = reference.get_reference("furnace", 8, 8, max_depth=3, spp=8, folder=folder, progress=False)
+    _, _, status = get(8)
     assert status == "reused" and os.stat(path).st_mtime_ns == mtime
     # more spp than stored: stale, re-rendered in place
-    _, meta, status = reference.get_reference("furnace", 8, 8, max_depth=3, spp=32, folder=folder, progress=False)
+    _, meta, status = get(32)
     assert status == "replaced" and meta["spp"] == 32
     # other depth: its own file
-    _, _, status = reference.get_reference("furnace", 8, 8, max_depth=2, spp=16, folder=folder, progress=False)
+    _, _, status = get(16, max_depth=2)
     assert status == "rendered"
     # changed scene content under the same name and file: detected by the key
     image, meta = read_exr(path)
     write_exr(path, image, dict(meta, scene_key="something-else"))
-    _, _, status = reference.get_reference("furnace", 8, 8, max_depth=3, spp=16, folder=folder, progress=False)
+    _, _, status = get(16)
+    assert status == "replaced"
+    with open(path, "wb") as fh:   # unreadable: replaced too
+        fh.write(b"not an exr")
+    _, _, status = get(16)
     assert status == "replaced"
 
 
