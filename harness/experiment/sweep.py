@@ -28,35 +28,71 @@ def prepare(exp, out: str):
     """Everything that can fail on bad input, before anything is written: output folder, scenes,
     references given by path. Returns the loaded scenes."""
     from harness.render import loading
+    check_output_folder(out)
+    loaded = []
+    for spec in exp.scenes:
+        scene, desc = loading.load(spec, exp.width, exp.height, exp.scale)
+        w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
+        given = given_reference(exp, spec, desc)
+        if given:
+            check_given_reference(given, desc["name"], w, h)
+        loaded.append((spec, scene, desc, given))
+    return loaded
+
+
+def check_output_folder(out: str, probe: bool = True) -> None:
+    """The output folder can be made: its nearest existing parent is a folder, and (``probe``) a file
+    can be written there. A dry run does not probe: it writes nothing, not even a probe."""
     parent = out
     while not os.path.exists(parent):
         parent = os.path.dirname(parent) or "."
     if not os.path.isdir(parent):
         raise UserError(f"output folder {out} is not writable: {parent} is not a folder")
+    if not probe:
+        return
     try:  # a real write test: permission bits say nothing for root or on read-only mounts
-        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=parent)
+        fd, probe_path = tempfile.mkstemp(prefix=".probe-", dir=parent)
         os.close(fd)
-        os.unlink(probe)
+        os.unlink(probe_path)
     except OSError as exc:
         raise UserError(f"output folder {out} is not writable: {exc.strerror}") from None
-    loaded = []
-    for spec in exp.scenes:
-        scene, desc = loading.load(spec, exp.width, exp.height, exp.scale)
-        w, h = (int(v) for v in scene.sensors()[0].film().crop_size())
-        given = exp.references.get(desc["name"]) or exp.references.get(spec)
-        if given:
-            try:
-                image, _ = read_exr(given)
-            except Exception as exc:  # noqa: BLE001 - OpenEXR raises RuntimeError for any unreadable file
-                raise UserError(f"reference {given} cannot be read as an EXR image: {str(exc).splitlines()[0]}") from None
-            bad = int(np.count_nonzero(~np.isfinite(image)))
-            if bad:
-                raise UserError(f"reference {given} has {bad} non-finite values (NaN/Inf): relMSE against it is undefined")
-            if image.shape[:2] != (h, w):
-                raise UserError(f"reference {given} is {image.shape[1]}x{image.shape[0]}, scene '{desc['name']}' "
-                                f"renders {w}x{h}")
-        loaded.append((spec, scene, desc, given))
-    return loaded
+
+
+def given_reference(exp, spec: str, desc: dict) -> str | None:
+    """The reference EXR the config gives for a scene (by name or by its spec), or None: render one."""
+    return exp.references.get(desc["name"]) or exp.references.get(spec)
+
+
+def check_given_reference(given: str, name: str, width: int, height: int) -> None:
+    """A given reference must read as an EXR, be finite and have the scene's size."""
+    try:
+        image, _ = read_exr(given)
+    except Exception as exc:  # noqa: BLE001 - OpenEXR raises RuntimeError for any unreadable file
+        raise UserError(f"reference {given} cannot be read as an EXR image: {str(exc).splitlines()[0]}") from None
+    bad = int(np.count_nonzero(~np.isfinite(image)))
+    if bad:
+        raise UserError(f"reference {given} has {bad} non-finite values (NaN/Inf): relMSE against it is undefined")
+    if image.shape[:2] != (height, width):
+        raise UserError(f"reference {given} is {image.shape[1]}x{image.shape[0]}, scene '{name}' "
+                        f"renders {width}x{height}")
+
+
+def sweep_cells(exp, loaded: list) -> list[tuple]:
+    """Every cell of ``exp`` in the order a sweep runs them, as (spec, scene, desc, given, method, run,
+    seed, key) from ``loaded``'s (spec, scene, desc, given) per scene."""
+    cells = []
+    for spec, scene, desc, given in loaded:
+        for m in exp.methods:
+            overrides = config_mod.method_overrides(m, exp.method_defaults)
+            for run, seed in enumerate(exp.seeds()):
+                key = config_mod.cell_key(exp, desc["key"], m, seed, overrides)
+                cells.append((spec, scene, desc, given, m, run, seed, key))
+    return cells
+
+
+def cells_to_run(out: str, cells: list) -> list[tuple]:
+    """The cells without a valid stored file for their key: what a sweep runs (and a dry run lists)."""
+    return [c for c in cells if not cell_done(out, c[-1])]
 
 
 def run_experiment(exp, out: str | None = None, quiet: bool = False) -> str:
@@ -93,14 +129,8 @@ def _sweep(exp, out: str, quiet: bool, loaded) -> str:
     write_atomic(os.path.join(out, "config.resolved.yaml"), yaml.safe_dump(exp.resolved(), sort_keys=False))
     max_depth = TracerConfig.from_dict(exp.tracer).max_depth
     prov = provenance.provenance()
-    cells = []
-    for spec, scene, desc, given in loaded:
-        for m in exp.methods:
-            overrides = config_mod.method_overrides(m, exp.method_defaults)
-            for run, seed in enumerate(exp.seeds()):
-                key = config_mod.cell_key(exp, desc["key"], m, seed, overrides)
-                cells.append((spec, scene, desc, given, m, run, seed, key))
-    todo = [c for c in cells if not cell_done(out, c[-1])]
+    cells = sweep_cells(exp, loaded)
+    todo = cells_to_run(out, cells)
     if not quiet:
         print(f"{exp.name}: {len(cells)} cells, {len(cells) - len(todo)} done, {len(todo)} to run -> {out}", flush=True)
     if exp.executor.get("type") == "ray":

@@ -48,7 +48,8 @@ def describe(scene_spec: str, width: int | None = None, height: int | None = Non
         _check_resolution(width, height)
         d = entry.build(mi, width, height)
         digest = hashlib.sha256(repr(sorted(_plain(d).items())).encode()).hexdigest()
-        return {"kind": "builtin", "name": scene_spec, "dict": d, "key": digest}
+        # the film's size too: a dry run needs it (the cached reference's name) and loads no scene
+        return {"kind": "builtin", "name": scene_spec, "dict": d, "key": digest, "width": width, "height": height}
     path = os.path.abspath(scene_spec)
     if not os.path.exists(path):
         known = ", ".join(BUILTIN)
