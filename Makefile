@@ -23,12 +23,15 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m "" 
 
-# extra options for the sweep, e.g. make reproduce ARGS="--set 'methods=[pt, ppg, vapg]'"
+# extra options for the sweep, e.g. make reproduce ARGS="--set 'methods=[pt, ppg, vapg]'";
+# make reproduce DRY_RUN=1: both configs' cells (done or to run), references to render and the summed
+# estimate, rendering and writing nothing
 ARGS ?=
+DRY_RUN ?=
 reproduce: $(STAMP)
-	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml $(ARGS)
-	@echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)"
-	@echo "pages: $(CURDIR)/results/equal-spp/report.html $(CURDIR)/results/equal-time/report.html (index: $(CURDIR)/results/index.html)"
+	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml $(if $(DRY_RUN),--dry-run) $(ARGS)
+	@$(if $(DRY_RUN),:,echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)")
+	@$(if $(DRY_RUN),:,echo "pages: $(CURDIR)/results/equal-spp/report.html $(CURDIR)/results/equal-time/report.html (index: $(CURDIR)/results/index.html)")
 
 thresholds: $(STAMP)
 	$(PY) -m harness thresholds configs/ci.yaml $(if $(METHODS),--methods $(METHODS))

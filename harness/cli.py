@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a config key (YAML value; dots for nesting), e.g. --set preset=paper --set scale=4")
     run.add_argument("--executor", choices=["local", "ray"], help="where cells run (default: the config's, else local)")
     run.add_argument("--ray-address", help="Ray cluster address (default: $RAY_ADDRESS, else a local cluster)")
+    run.add_argument("--dry-run", action="store_true", help="list the cells that would run and those already "
+                     "stored, the references to render and an estimated wall time; renders and writes nothing")
 
     cv = sub.add_parser("curve", help="relMSE against the budget: the config run once per budget, log-log plot and "
                         "the budget from which each method beats PT")
@@ -251,6 +253,8 @@ def _run(args) -> int:
     if any(e.executor["type"] == "ray" for e in experiments):
         from harness.experiment.ray_executor import import_ray
         import_ray()  # one error line before any work where Ray is missing
+    if args.dry_run:
+        return _dry_run(experiments, args.out)
     status = 0
     for exp in experiments:
         try:
@@ -262,6 +266,17 @@ def _run(args) -> int:
         if not args.no_report:
             _report(folder)
     return status
+
+
+def _dry_run(experiments, out) -> int:
+    from harness.experiment import plan
+    earlier: dict = {}   # a reference the first experiment renders, the next ones find cached
+    plans = [plan.plan_experiment(exp, out, earlier) for exp in experiments]  # every check before any line
+    for p in plans:
+        print(plan.format_plan(p))
+    if len(plans) > 1:
+        print(plan.format_total(plans))
+    return 0
 
 
 def _report(folder) -> int:

@@ -82,6 +82,8 @@ def bench_scenes(args) -> int:
     from harness.render import loading
     from harness import metrics
     from harness.experiment import reference
+    from harness.experiment.plan import BENCH_SCENES
+    from harness.files import write_atomic
     from harness.render.tracer import Tracer, TracerConfig, native_render
     from methods.pt import PathTracing
     rows = []
@@ -106,6 +108,10 @@ def bench_scenes(args) -> int:
         print(f"| {r['scene']} | {r['width']}x{r['height']} | {r['native_seconds']:.2f} | {r['native_msps']:.2f} | "
               f"{r['pt_relmse']:.4g} |")
     print(metrics.DEFINITION.replace("mean of R runs", f"one run, reference {args.reference_spp} spp"))
+    result = {"rows": [dict(r, spp=args.spp, max_depth=args.max_depth) for r in rows], "variant": prov["variant"],
+              "spp": args.spp, "cpu_count": prov["cpu_count"]}
+    # kept: a dry run (run --dry-run) estimates cells and references from these native path times
+    write_atomic(BENCH_SCENES, json.dumps(result))
     if args.json:
         print(json.dumps({"rows": rows, "variant": prov["variant"], "spp": args.spp}))
     return 0
