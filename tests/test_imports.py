@@ -14,7 +14,7 @@ PACKAGES = ("harness", "methods", "scenes")
 # imports the other. Shared leaves (errors, atomic files, image metrics) sit just above it.
 LAYERS = [
     ("contract", ("methods.base",)),
-    ("leaves", ("harness.errors", "harness.files", "harness.metrics", "harness.flip", "scenes")),
+    ("leaves", ("harness.errors", "harness.files", "harness.metrics", "harness.flip", "harness.display", "scenes")),
     ("methods", ("methods",)),
     ("engine", ("harness.render",)),
     ("experiment", ("harness.experiment",)),

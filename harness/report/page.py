@@ -29,29 +29,15 @@ import os
 import numpy as np
 
 from harness import metrics
+from harness.display import auto_scale, choose_crops, crop_size, tonemap
 from harness.report import tables
 from harness.files import atomic_file, write_atomic
 
 EXPOSURE_STOPS = (-2, -1, 0, 1, 2)   # relative to the automatic exposure, one PNG each
-N_CROPS = 3
 EPS = metrics.EPS
 
 
 # ---- images ---------------------------------------------------------------------------------------
-def tonemap(image: np.ndarray, scale: float) -> np.ndarray:
-    """Linear RGB times ``scale`` -> 8-bit sRGB (colour-science's sRGB encoding), clipped to [0, 1]."""
-    import colour
-    x = np.clip(np.nan_to_num(image[..., :3] * scale, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
-    return np.round(colour.cctf_encoding(x, function="sRGB") * 255.0).astype(np.uint8)
-
-
-def auto_scale(reference: np.ndarray) -> float:
-    """The exposure at stop 0: the reference's 99.5th percentile of luminance maps to white."""
-    lum = reference[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
-    p = float(np.percentile(lum[np.isfinite(lum)], 99.5)) if np.isfinite(lum).any() else 1.0
-    return 1.0 / p if p > 0 else 1.0
-
-
 def save_rgb(path: str, rgb8: np.ndarray) -> None:
     from PIL import Image
     with atomic_file(path) as tmp:
@@ -84,26 +70,6 @@ def colour_bar(path: str, lo: float, hi: float, log: bool, label: str, cmap: str
     norm = matplotlib.colors.LogNorm(lo, hi) if log else matplotlib.colors.Normalize(lo, hi)
     fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), cax=ax, orientation="horizontal", label=label)
     tables.save_png(fig, path, tight=False)
-
-
-def choose_crops(images: list, size: int, n: int = N_CROPS) -> list:
-    """Up to ``n`` non-overlapping ``size``-square windows (x, y) where the images (H, W, 3 in [0, 1])
-    differ most: the largest sums of the per-pixel standard deviation across images."""
-    if len(images) < 2:
-        return []
-    spread = np.std(np.stack(images), axis=0).mean(axis=-1)
-    h, w = spread.shape
-    size = min(size, h, w)
-    integral = np.pad(spread, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
-    sums = integral[size:, size:] - integral[:-size, size:] - integral[size:, :-size] + integral[:-size, :-size]
-    out = []
-    for _ in range(n):
-        y, x = np.unravel_index(int(np.argmax(sums)), sums.shape)
-        if not np.isfinite(sums[y, x]) or sums[y, x] <= 0:
-            break
-        out.append((int(x), int(y)))
-        sums[max(0, y - size + 1):y + size, max(0, x - size + 1):x + size] = -np.inf  # no overlap
-    return out
 
 
 # ---- per-scene data -------------------------------------------------------------------------------
@@ -175,7 +141,7 @@ def _scene_assets(folder, runs, scene, methods, assets) -> dict:
             save_rgb(os.path.join(sub, f"{_safe(name)}_e{stop}.png"), tonemap(img, scale * 2.0 ** stop))
     h, w = shape[:2]
     base = [tonemap(img, scale).astype(np.float32) / 255.0 for img in images.values()]
-    out["crop_size"] = max(8, min(h, w) // 4)
+    out["crop_size"] = crop_size(h, w)
     out["crops"] = choose_crops(base, out["crop_size"])
     if ref is None:
         return out
