@@ -30,6 +30,7 @@ import time
 import numpy as np
 
 from harness.experiment import config as config_mod
+from harness.experiment import probes as probe_maps
 from harness.experiment.budget import Clock, Schedule, pass_sizes
 from harness.experiment.row import CellRow
 from harness.experiment.resources import (kernel_cache_files, kernels_compiled_since, peak_rss_mb, release_memory,
@@ -39,12 +40,14 @@ from harness.experiment.seeds import (WARMUP_SEED, method_seed, pass_seed, seed_
 
 
 def run_cell(exp, scene, ref, spec, seed: int, progress=None,
-             warmup: Warmup | None = None) -> tuple[CellRow, list, np.ndarray]:
+             warmup: Warmup | None = None, probes: list | None = None) -> tuple[CellRow, list, np.ndarray]:
     """Train and render one (scene, method, seed) under the experiment's budget.
 
     ``warmup`` remembers what this process has already compiled (the sweep holds one for all its
-    cells); without one the cell warms up on its own. Returns (row of numbers for the runs table,
-    convergence rows, final image)."""
+    cells); without one the cell warms up on its own. ``probes``: pixels of the learned-distribution
+    view, whose maps of the frozen guide are taken after the last pass (``row.probe_view``, their
+    cost ``row.seconds_probes``). Returns (row of numbers for the runs table, convergence rows,
+    final image)."""
     from harness.render.tracer import TracerConfig
     tracer_cfg = TracerConfig.from_dict(exp.tracer)
     overrides = config_mod.method_overrides(spec, exp.method_defaults)
@@ -81,7 +84,12 @@ def run_cell(exp, scene, ref, spec, seed: int, progress=None,
     if still_training:  # every pass trained (training fraction near 1): freeze all the same
         _freeze(guide, cell)
     cell.kernels_compiled = kernels_compiled_since(kernels_before)
-    return _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
+    row, conv, final = _finish_cell(exp, ref, tracer, cell, overrides, mseed, timed_budget)
+    # The guide stays frozen through the render passes, so its maps now are the ones it rendered
+    # with; taken here, off the clock and after every number of the row, they change none of them.
+    row.probe_view = probe_maps.cell_view(tracer, scene, list(probes or []), tracer_cfg.max_depth)
+    row.seconds_probes = row.probe_view["seconds"] if row.probe_view else 0.0
+    return row, conv, final
 
 
 @dataclasses.dataclass

@@ -22,7 +22,10 @@ key (with the closest valid one), and nothing in the results folder is touched. 
 ``metrics``        ``reference_spp``, ``checkpoints_spp``, ``checkpoints_seconds`` (time budgets: 10
                    log-spaced times from budget/100 by default), ``references``
                    (optional ``{scene: path.exr}`` to use given references instead of rendering),
-                   ``save_snapshots`` (also write the running image at each checkpoint as EXR)
+                   ``save_snapshots`` (also write the running image at each checkpoint as EXR),
+                   ``probes`` (``[[x, y], ...]``: pixels added to the learned-distribution view's own),
+                   ``probe_view`` (default true: that view, :mod:`harness.experiment.probes`),
+                   ``probe_spp`` (its reference's paths per cell of the square)
 ``variant``        Mitsuba variant (default: automatic)
 ``executor``       ``local`` (default: cells one after another in this process) or ``ray`` (one Ray task
                    per cell, see :mod:`harness.experiment.ray_executor`); as a mapping ``{type: ray, address: ...,
@@ -48,7 +51,8 @@ PRESETS = {
 }
 TOP_KEYS = {"name", "preset", "scenes", "methods", "budget", "training_fraction", "runs", "n_runs", "base_seed", "width",
             "height", "scale", "spp_per_pass", "tracer", "method_defaults", "metrics", "variant", "executor"}
-METRIC_KEYS = {"reference_spp", "checkpoints_spp", "checkpoints_seconds", "references", "save_snapshots"}
+METRIC_KEYS = {"reference_spp", "checkpoints_spp", "checkpoints_seconds", "references", "save_snapshots", "probes",
+               "probe_view", "probe_spp"}
 DEFAULT_TRAINING = {"spp": 0.33, "seconds": 0.30}
 
 
@@ -83,6 +87,11 @@ class Experiment:
     variant: str | None
     source: str = ""
     executor: dict = dataclasses.field(default_factory=lambda: {"type": "local"})  # never part of a cell's key
+    # the learned-distribution view (harness.experiment.probes): never part of a cell's key, it
+    # changes nothing the cell measures
+    probes: list = dataclasses.field(default_factory=list)
+    probe_view: bool = True
+    probe_spp: int = 64
 
     def resolved(self) -> dict:
         """The config as run, written next to the results."""
@@ -198,9 +207,34 @@ def load(path: str, overrides: dict | None = None) -> Experiment:
                              if metrics.get("checkpoints_seconds") is not None
                              else default_checkpoints_seconds(amount) if kind == "seconds" else []),
         references=refs, save_snapshots=bool(metrics.get("save_snapshots", False)), variant=cfg.get("variant"),
-        source=os.path.abspath(path), executor=_executor(cfg.get("executor"), where))
+        source=os.path.abspath(path), executor=_executor(cfg.get("executor"), where),
+        probes=probe_pixels(metrics.get("probes"), cfg.get("width"), cfg.get("height"), where),
+        probe_view=_flag(metrics.get("probe_view", True), "metrics.probe_view", where),
+        probe_spp=_positive_int(metrics.get("probe_spp", 64), "metrics.probe_spp", where))
     _validate_components(exp, where)
     return exp
+
+
+def _flag(value, key: str, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise UserError(f"'{key}' in {where} must be true or false, got {value!r}")
+    return value
+
+
+def probe_pixels(value, width, height, where: str) -> list:
+    """``metrics.probes``: a list of [x, y] pixels, inside the image where its size is known (the
+    sweep checks the others against the scene's own size)."""
+    if value is None:
+        return []
+    if not isinstance(value, list) or not all(
+            isinstance(p, list) and len(p) == 2 and all(isinstance(c, int) and not isinstance(c, bool) for c in p)
+            for p in value):
+        raise UserError(f"'metrics.probes' in {where} must be a list of [x, y] integer pixels, got {value!r}")
+    for x, y in value:
+        if x < 0 or y < 0 or (width is not None and x >= width) or (height is not None and y >= height):
+            size = f"{width or '?'}x{height or '?'}"
+            raise UserError(f"'metrics.probes' in {where}: pixel [{x}, {y}] is outside the {size} image")
+    return [list(p) for p in value]
 
 
 EXECUTORS = ("local", "ray")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from typing import Any
 
 
 def _json_number(x):
@@ -51,6 +52,9 @@ class CellRow:
     effective: dict                          # the tracer settings in force (after scene analysis)
     method_config: dict                      # the method's overrides
     guide_summary: dict                      # the guide's own counters
+    # the learned-distribution view (harness.experiment.probes), taken after the timed passes
+    seconds_probes: float = 0.0              # what it cost
+    probe_view: Any = None                   # its maps (arrays, stored beside the cell, not in the row)
 
     @property
     def relmse(self) -> float:
@@ -68,7 +72,7 @@ class CellRow:
     def flat(self) -> dict:
         out = dict(self.metrics)
         for f in dataclasses.fields(self):
-            if f.name == "metrics":
+            if f.name in ("metrics", "probe_view"):
                 continue
             value = getattr(self, f.name)
             if isinstance(value, (dict, list)):

@@ -14,6 +14,7 @@ import os
 import sys
 
 from harness.errors import UserError
+from harness.experiment.probes import store_cell_view
 from harness.experiment.row import CellId, CellRow
 from harness.files import TMP_PREFIX, write_atomic, write_exr
 
@@ -94,6 +95,7 @@ def store_cell(out, exp, desc, m, run, seed, key, result: CellRow, conv, image, 
         if snapshot is not None:
             write_exr(os.path.join(out, "images", "snapshots", f"{desc['name']}_{m.label}_seed{seed}_spp{c['spp']}.exr"),
                       snapshot, {"cell": key, "spp": c["spp"], "seconds": c["seconds"]})
+    store_cell_view(out, desc["name"], m.label, seed, result.probe_view)
     write_atomic(os.path.join(out, "cells", f"{key}.json"), json.dumps({"row": row, "convergence": conv}))
     return row
 

@@ -14,7 +14,7 @@ import tempfile
 
 import numpy as np
 
-from harness.experiment import provenance
+from harness.experiment import probes, provenance
 from harness.errors import UserError
 from harness.experiment import config as config_mod
 from harness.experiment.cell import Warmup, cell_line, run_cell
@@ -55,6 +55,9 @@ def prepare(exp, out: str):
             if image.shape[:2] != (h, w):
                 raise UserError(f"reference {given} is {image.shape[1]}x{image.shape[0]}, scene '{desc['name']}' "
                                 f"renders {w}x{h}")
+        for x, y in exp.probes:
+            if x >= w or y >= h:
+                raise UserError(f"'metrics.probes': pixel [{x}, {y}] is outside scene '{desc['name']}''s {w}x{h} image")
         loaded.append((spec, scene, desc, given))
     return loaded
 
@@ -110,11 +113,14 @@ def _sweep(exp, out: str, quiet: bool, loaded) -> str:
         if failed:
             raise CellsFailed(failed)
         return out
-    refs, warmup = {}, Warmup()
+    refs, pixels, warmup = {}, {}, Warmup()
     bar = tqdm(total=len(todo), desc=exp.name, unit="cell", disable=quiet, leave=False, file=sys.stderr)
     for spec, scene, desc, given, m, run, seed, key in todo:
         if desc["name"] not in refs:
             refs[desc["name"]] = reference_for(exp, spec, scene, desc, given, max_depth, quiet)
+            pixels[desc["name"]] = probes.scene_probes(exp, scene, refs[desc["name"]][0], max_depth)
+            if pixels[desc["name"]]:
+                probes.scene_view(out, scene, desc, pixels[desc["name"]], max_depth, exp.probe_spp)
         ref, ref_meta = refs[desc["name"]]
         bar.set_postfix_str(f"{desc['name']} {m.label} seed {seed}")
         inner = tqdm(total=exp.budget, desc="  " + ("spp" if exp.budget_kind == "spp" else "seconds"),
@@ -124,7 +130,8 @@ def _sweep(exp, out: str, quiet: bool, loaded) -> str:
         def progress(n_pass, spp, elapsed, inner=inner):
             inner.n = min(spp if exp.budget_kind == "spp" else elapsed, exp.budget)
             inner.refresh()
-        row, conv, image = run_cell(exp, scene, ref, m, seed, progress=progress, warmup=warmup)
+        row, conv, image = run_cell(exp, scene, ref, m, seed, progress=progress, warmup=warmup,
+                                    probes=pixels[desc["name"]])
         inner.close()
         row = store_cell(out, exp, desc, m, run, seed, key, row, conv, image, ref_meta, prov)
         bar.update(1)

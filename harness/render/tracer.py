@@ -512,9 +512,7 @@ class Tracer:
         A non-finite guide output must never reach the image: such a lane is flagged (to be counted),
         its alpha falls back to 1 (BSDF sampling) and a non-finite pdf to 0."""
         si, guided = v.si, v.guided
-        query = Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
-                      roughness=bsdf_roughness(v.bsdf, si, guided) if self.product else None,
-                      flags=v.bsdf.flags() if self.caps.query_flags else None)
+        query = self.vertex_query(si, v.bsdf, guided)
         # The light direction only where the light sample can contribute (drawn, visible, non-zero):
         # its pdf under the guide is needed for NEE's MIS weight alone, and a guide skips the
         # evaluation on lanes given the zero vector (on door ~1 % of the lanes have such a sample).
@@ -536,6 +534,22 @@ class Tracer:
         # lanes counted as bad. With alpha = 1 the guide's terms carry weight 0 in every mixture pdf.
         alpha = dr.select(guided & ~bad, dr.clip(g.alpha, 0.0, 1.0), 1.0)
         return g, alpha, bad
+
+    def vertex_query(self, si, bsdf, active) -> Query:
+        """The guide's query at a surface interaction: what every guided vertex asks with."""
+        return Query(p=si.p, n=si.sh_frame.n, wi=si.to_world(si.wi),
+                     roughness=bsdf_roughness(bsdf, si, active) if self.product else None,
+                     flags=bsdf.flags() if self.caps.query_flags else None)
+
+    def guide_pdf(self, query, wo, active):
+        """(alpha, guide pdf at ``wo``) for the queries, asked as a guided vertex asks for the pdf of
+        the BSDF's sample (``wo`` in its place, no light sample; a guide with a fixed alpha is told
+        that none of its own samples will be used, so it must answer at ``wo``). Outside any pass:
+        the learned-distribution view reads a frozen guide with it."""
+        n = dr.width(active)
+        pick = None if self.guide.fixed_bsdf_fraction is None else dr.full(mi.Bool, False, n)
+        g = self._guide_vertex(query, dr.full(mi.Point2f, 0.5, n), wo, dr.zeros(mi.Vector3f, n), active, (), pick)
+        return g.alpha, g.pdf_bsdf
 
     def _nee_contribution(self, s, light, draw, step):
         """The light sample's radiance, MIS-weighted against the pdf the path's own strategy (the
