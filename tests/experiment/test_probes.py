@@ -92,11 +92,14 @@ def test_the_furnace_reference_is_the_cosine_of_its_constant_radiance(scenes):
     analytic = np.broadcast_to(np.maximum(z_mid, 0.0)[:, None] / math.pi, ref["map"].shape)
     upper = z_mid > 0
     assert np.all(ref["map"][~upper] == 0)
-    z = (ref["map"][upper] - analytic[upper]) / ref["stderr"][upper]
-    # with the standard error estimated from 64 samples per cell, z is Student-t with 63 degrees of
-    # freedom: E z² = 63/61; over 4096 cells the mean of z² is within ±0.1 of it unless the map is wrong
-    assert abs(np.mean(z ** 2) - 63 / 61) < 0.1, np.mean(z ** 2)
-    assert abs(np.mean(z)) * math.sqrt(z.size) < 5       # no bias across the hemisphere
+    # Each cell's error is pooled over its row (the same cos θ, so the same distribution): a cell's
+    # own estimate from its 64 samples is correlated with its mean and biased every z low (measured:
+    # mean z · √N ≈ -3 on a correct map). Then z is a standard normal: over the 4096 cells above the
+    # wall, mean z² within 0.1 of 1 (its sd ≈ 0.03) and the mean z within 5 of its standard error.
+    pooled = np.sqrt(np.mean(ref["stderr"].astype(np.float64) ** 2, axis=1, keepdims=True))
+    z = (ref["map"][upper] - analytic[upper]) / pooled[upper]
+    assert abs(np.mean(z ** 2) - 1.0) < 0.1, np.mean(z ** 2)
+    assert abs(np.mean(z)) * math.sqrt(z.size) < 5, np.mean(z)      # no bias across the hemisphere
     irradiance = math.pi * furnace_expected(MAX_DEPTH - 1)
     error = math.sqrt(np.sum(ref["stderr"].astype(np.float64) ** 2)) * probes.CELL_SR * ref["irradiance"]
     assert abs(ref["irradiance"] - irradiance) < 5 * error, (ref["irradiance"], irradiance, error)
