@@ -78,8 +78,8 @@ def node_name() -> str:
 
 def store_cell(out, exp, desc, m, run, seed, key, result: CellRow, conv, image, ref_meta, prov,
                node: str | None = None) -> dict:
-    """Write a finished cell: its image, snapshots and (last: the commit point of the cell) its JSON
-    file, each atomically; the row is the cell's result with where and on what it ran
+    """Write a finished cell: its image, snapshots, learned-distribution maps (if taken) and (last:
+    the commit point of the cell) its JSON file, each atomically; the row is the cell's result with where and on what it ran
     (:class:`CellId`). Returns that flat row."""
     ident = CellId(cell=key, experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
                    seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,

@@ -14,6 +14,9 @@ A researcher judges a guiding method by looking, so the page puts, per scene:
 * relMSE against spp and against seconds (the experiment's convergence plot: one line per method,
   band = min..max over runs), the run-time split (tracing, inference, training, cache) as stacked
   bars and peak memory in the training and guiding-only phases;
+* the learned-distribution view (:mod:`harness.experiment.probes`): markers for the scene's probe
+  pixels on the reference image; a click shows that probe's maps, the reference Li·|cos| beside every
+  method's frozen guide pdf and the mixture with the BSDF it samples, on one log colour scale per probe;
 * the table with mean, spread, marks, realised time and training share, FLIP, the paired per-seed
   ratio to PT with its 95 % interval, the notes (lost samples, reference floor) and the provenance.
 
@@ -35,6 +38,7 @@ from harness.files import atomic_file, write_atomic
 
 EXPOSURE_STOPS = (-2, -1, 0, 1, 2)   # relative to the automatic exposure, one PNG each
 EPS = metrics.EPS
+PROBE_DECADES = 4                    # the probe maps' log colour scale spans this many decades
 
 
 # ---- images ---------------------------------------------------------------------------------------
@@ -199,6 +203,79 @@ def backfill_flip(folder: str, runs):
     return runs
 
 
+def _probe_view(folder, runs, scene, methods, seeds, sub, base) -> str:
+    """The learned-distribution view's section (:mod:`harness.experiment.probes`): the scene's probes
+    as markers on the reference image (a click switches the probe shown) and, per probe, the reference
+    Li·cos beside every method's guide pdf and the mixture it samples, PNGs on one log colour scale
+    per probe. Empty where the sweep stored no view."""
+    from harness.experiment import probes
+    view_dir = probes.view_folder(folder, scene)
+    if not os.path.exists(os.path.join(view_dir, "view.json")):
+        return ""
+    with open(os.path.join(view_dir, "view.json")) as fh:
+        view = json.load(fh)
+    with np.load(os.path.join(view_dir, "reference.npz")) as f:
+        reference = f["map"]
+    maps = {}
+    for m in methods:
+        path = probes.cell_view_path(folder, scene, m, seeds[m]) if seeds.get(m) is not None else None
+        if path and os.path.exists(path):
+            with np.load(path) as f:
+                maps[m] = {"guide": f["guide"], "mixture": f["mixture"], "alpha": f["alpha"]}
+    h, w = _image_size(sub)
+    zoom = max(1, min(4, 480 // max(w, 1)))
+    shown = "reference" if os.path.exists(os.path.join(sub, "reference_e0.png")) else _safe(next(iter(seeds), ""))
+    markers, panels = [], []
+    for i, (pixel, vertex) in enumerate(zip(view["pixels"], view["vertices"])):
+        x, y = pixel
+        markers.append(f"<button class='probe{' active' if i == 0 else ''}' data-probe='{i}' title='probe {i + 1} at "
+                       f"x={x}, y={y}' style='left:{(x + 0.5) * zoom}px;top:{(y + 0.5) * zoom}px'>{i + 1}</button>")
+        hidden = "" if i == 0 else " hidden"
+        if not vertex["found"]:
+            panels.append(f"<div class='probe-maps' data-probe='{i}'{hidden}><p class='note'>Probe {i + 1} "
+                          f"(x={x}, y={y}): {_esc(vertex['why'])}; no maps.</p></div>")
+            continue
+        entries = [("reference", "reference Li·|cos|, normalised", reference[i])]
+        for m, mm in maps.items():
+            if np.isfinite(mm["guide"][i]).any():
+                entries.append((f"{m}_guide", f"{m}: guide pdf", mm["guide"][i]))
+            entries.append((f"{m}_mixture", f"{m}: sampled mixture, α = {float(mm['alpha'][i]):.2f}", mm["mixture"][i]))
+        positive = np.concatenate([e[2][np.isfinite(e[2]) & (e[2] > 0)].ravel() for e in entries])
+        hi = float(np.percentile(positive, 99.9)) if positive.size else 1.0
+        lo = hi * 10.0 ** -PROBE_DECADES
+        colour_bar(os.path.join(sub, f"probe{i}_bar.png"), lo, hi, True, f"probe {i + 1}: pdf (1/sr), log scale")
+        figs = []
+        for key, caption, square in entries:
+            save_rgb(os.path.join(sub, f"probe{i}_{_safe(key)}.png"), false_colour(np.nan_to_num(square), lo, hi, log=True))
+            figs.append(f"<figure><img class='probe-map' alt='probe {i + 1} {_esc(key)}' width='{2 * square.shape[1]}' "
+                        f"height='{2 * square.shape[0]}' src='{base}probe{i}_{_esc(_safe(key))}.png'><figcaption>"
+                        f"{_esc(caption)}, ∫ = {probes.integral(np.nan_to_num(square)):.3f}</figcaption></figure>")
+        where = f"vertex at ({', '.join(f'{c:.3g}' for c in vertex['p'])}), normal ({', '.join(f'{c:.2f}' for c in vertex['n'])})"
+        after = f", after {vertex['depth']} delta vertices" if vertex["depth"] else ""
+        panels.append(f"<div class='probe-maps' data-probe='{i}'{hidden}><p class='note'>Probe {i + 1} (x={x}, y={y}): "
+                      f"{_esc(where + after)}</p><div class='grid'>{''.join(figs)}</div>"
+                      f"<img alt='probe {i + 1} colour bar' src='{base}probe{i}_bar.png'></div>")
+    cost = tables.column(runs[runs.scene == scene], "seconds_probes", float("nan"))
+    cost_line = (f"; the maps of one cell cost {cost.mean():.2f} s on average (max {cost.max():.2f} s), after its timed "
+                 f"passes" if cost.notna().any() else "")
+    return (f"<h3>Learned distributions at probe pixels</h3><p class='note'>Click a probe on the image. Each map is the "
+            f"sphere at the probe's first guided vertex on the equal-area square in its shading frame: the normal along "
+            f"the top row, the horizon across the middle, azimuth across; {view['grid'][0]}x{view['grid'][1]} cells. "
+            f"The reference is {view['reference_spp']} native paths per cell ({view['seconds']:.1f} s for the scene's "
+            f"probes){_esc(cost_line)}. One log colour scale per probe, {PROBE_DECADES} decades below its 99.9th "
+            f"percentile.</p><div class='probe-pick' style='width:{w * zoom}px;height:{h * zoom}px'>"
+            f"<img alt='probe picker' width='{w * zoom}' height='{h * zoom}' src='{base}{shown}_e0.png'>"
+            + "".join(markers) + "</div>" + "".join(panels))
+
+
+def _image_size(sub) -> tuple:
+    """(height, width) of the scene's tone-mapped images (its first PNG)."""
+    from PIL import Image
+    first = sorted(f for f in os.listdir(sub) if f.endswith("_e0.png"))[0]
+    with Image.open(os.path.join(sub, first)) as im:
+        return im.height, im.width
+
+
 def _time_memory_plot(runs, scene, methods, path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -282,6 +359,11 @@ img.shot.pinned{outline:3px solid #e33}
 table.t{border-collapse:collapse;font-size:.9em} table.t td,table.t th{border:1px solid #bbb;padding:3px 6px}
 pre{background:#eee;padding:.6em;overflow-x:auto;font-size:.8em}
 .note{font-size:.85em;color:#444;max-width:70em}
+.probe-pick{position:relative;margin:.5em 0} .probe-pick img{image-rendering:pixelated;border:1px solid #999}
+button.probe{position:absolute;transform:translate(-50%,-50%);width:1.7em;height:1.7em;border-radius:50%;padding:0;
+  border:2px solid #fff;background:#2a6;color:#fff;font-size:.75em;cursor:pointer}
+button.probe.active{background:#e33}
+img.probe-map{image-rendering:pixelated;border:1px solid #999}
 """
 
 PAGE_JS = """
@@ -306,6 +388,14 @@ PAGE_JS = """
   });
   slider.addEventListener('input', refresh);
   refresh();
+  // the learned-distribution view: a probe's marker shows that probe's maps (one scene at a time)
+  document.querySelectorAll('button.probe').forEach(function(b){
+    b.addEventListener('click', function(){
+      var section = b.closest('.probe-pick').parentNode;
+      section.querySelectorAll('button.probe').forEach(function(o){ o.classList.toggle('active', o===b); });
+      section.querySelectorAll('.probe-maps').forEach(function(p){ p.hidden = p.dataset.probe !== b.dataset.probe; });
+    });
+  });
 })();
 """
 
@@ -365,6 +455,7 @@ def write_page(folder: str, runs, summary, scenes, methods, floors) -> str:
                                f"{info['maps'][m][kind]:.3g}</figcaption></figure>" for m in info["maps"])
                 body.append(f"<h3>{title} (shown run)</h3><div class='grid'>{figs}</div>"
                             f"<img alt='{kind} colour bar' src='{base}{kind}_bar.png'>")
+        body.append(_probe_view(folder, runs, scene, mine, info["seeds"], os.path.join(assets, _safe(scene)), base))
         conv = os.path.join("plots", f"{_safe(scene)}_convergence.png")
         if os.path.exists(os.path.join(folder, conv)):
             body.append(f"<h3>Error against samples and against run time</h3><img alt='convergence' src='{conv}'>")

@@ -91,6 +91,46 @@ def test_page_in_a_real_browser(swept, tmp_path):
     assert pixels.shape[0] > 500 and pixels.std() > 10  # not a blank page
 
 
+def test_probe_switch_in_a_real_browser(swept):
+    """The learned-distribution view: a marker per probe on the image; clicking one shows that probe's
+    maps (reference, every method's mixture, the guides of the methods that guide) and hides the rest."""
+    out, paths = swept
+    chromium = backend.find_chromium()
+    if chromium is None:
+        pytest.fail(f"no chromium: {backend.CHROMIUM_HINT}")
+    from playwright.sync_api import sync_playwright
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"])
+        tab = browser.new_page(viewport={"width": 1200, "height": 900})
+        errors = []
+        tab.on("pageerror", lambda e: errors.append(str(e)))
+        tab.on("requestfailed", lambda r: errors.append(f"failed: {r.url}"))
+        tab.goto("file://" + paths["html"], wait_until="load")
+        markers = tab.locator("button.probe")
+        n = markers.count()
+        assert n >= 2, n
+
+        def visible():
+            return tab.evaluate("Array.from(document.querySelectorAll('.probe-maps')).filter(p => !p.hidden)"
+                                ".map(p => p.dataset.probe)")
+        assert visible() == ["0"]
+        first = tab.locator(".probe-maps[data-probe='0'] img.probe-map")
+        alts = [first.nth(k).get_attribute("alt") for k in range(first.count())]
+        assert alts == ["probe 1 reference", "probe 1 pt_mixture", "probe 1 ppg_guide", "probe 1 ppg_mixture"], alts
+        markers.nth(n - 1).click()
+        assert visible() == [str(n - 1)]
+        assert tab.locator("button.probe.active").get_attribute("data-probe") == str(n - 1)
+        shown = tab.locator(f".probe-maps[data-probe='{n - 1}'] img.probe-map")
+        assert shown.count() == 4 and all(shown.nth(k).is_visible() for k in range(4))
+        assert not first.nth(0).is_visible()
+        markers.nth(0).click()
+        assert visible() == ["0"]
+        sizes = tab.evaluate("Array.from(document.querySelectorAll('img.probe-map')).map(i => [i.complete, i.naturalWidth])")
+        assert all(done and w == 128 for done, w in sizes), sizes      # every map's PNG loads: 128 azimuth cells
+        assert errors == []
+        browser.close()
+
+
 def test_tonemap_is_srgb_and_exposure_doubles_linear_light():
     x = np.full((1, 1, 3), 0.25, np.float32)
     import colour
