@@ -4,6 +4,7 @@ shows the reference, the exposure slider swaps the PNGs, the screenshot is not b
 building blocks (tone map, crops, error maps) on hand-made images."""
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numpy as np
@@ -50,12 +51,13 @@ def test_the_page_and_its_assets_are_written(swept):
     assert runs.peak_rss_render_mb.notna().all() and runs[runs.method == "ppg"].peak_rss_training_mb.notna().all()
 
 
-def test_page_in_a_real_browser(swept, tmp_path):
-    out, paths = swept
+@contextlib.contextmanager
+def browser_tab():
+    """(browser, tab, errors): a headless chromium tab collecting console errors, page errors and
+    failed requests."""
     chromium = backend.find_chromium()
     if chromium is None:
         pytest.fail(f"no chromium: {backend.CHROMIUM_HINT}")
-    from PIL import Image
     from playwright.sync_api import sync_playwright
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"])
@@ -64,6 +66,13 @@ def test_page_in_a_real_browser(swept, tmp_path):
         tab.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         tab.on("pageerror", lambda e: errors.append(str(e)))
         tab.on("requestfailed", lambda r: errors.append(f"failed: {r.url}"))
+        yield browser, tab, errors
+
+
+def test_page_in_a_real_browser(swept, tmp_path):
+    out, paths = swept
+    from PIL import Image
+    with browser_tab() as (browser, tab, errors):
         tab.goto("file://" + paths["html"], wait_until="load")
         assert errors == []
         sizes = tab.evaluate("Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
@@ -95,16 +104,7 @@ def test_probe_switch_in_a_real_browser(swept):
     """The learned-distribution view: a marker per probe on the image; clicking one shows that probe's
     maps (reference, every method's mixture, the guides of the methods that guide) and hides the rest."""
     out, paths = swept
-    chromium = backend.find_chromium()
-    if chromium is None:
-        pytest.fail(f"no chromium: {backend.CHROMIUM_HINT}")
-    from playwright.sync_api import sync_playwright
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, args=["--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"])
-        tab = browser.new_page(viewport={"width": 1200, "height": 900})
-        errors = []
-        tab.on("pageerror", lambda e: errors.append(str(e)))
-        tab.on("requestfailed", lambda r: errors.append(f"failed: {r.url}"))
+    with browser_tab() as (browser, tab, errors):
         tab.goto("file://" + paths["html"], wait_until="load")
         markers = tab.locator("button.probe")
         n = markers.count()
