@@ -12,3 +12,4 @@ width: 48
 height: 32
 metrics:
   reference_spp: 2048
+  probe_view: false        # the gate judges relMSE; the learned-distribution view would add ~1 s per cell

@@ -157,6 +157,7 @@ def _describe_scenes(exp):
         given = sweep.given_reference(exp, spec, desc)
         if given:
             sweep.check_given_reference(given, desc["name"], w, h)
+        sweep.check_probes(exp, desc["name"], w, h)
         described.append((spec, scene, desc, given))
         sizes[desc["name"]] = (w, h)
     return described, sizes

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from typing import Any
 
 
 def _json_number(x):
@@ -54,6 +55,9 @@ class CellRow:
     # what it cost beyond its budget (a dry run's estimate of the cells still to run comes from these)
     seconds_warmup: float                    # the warm-up it ran (none where the process had warmed up its configuration)
     seconds_wall: float                      # start to final metrics: warm-up, passes, snapshots, FLIP
+    # the learned-distribution view (harness.experiment.probes), taken after the timed passes
+    seconds_probes: float = 0.0              # what it cost
+    probe_view: Any = None                   # its maps (arrays, stored beside the cell, not in the row)
 
     @property
     def relmse(self) -> float:
@@ -71,7 +75,7 @@ class CellRow:
     def flat(self) -> dict:
         out = dict(self.metrics)
         for f in dataclasses.fields(self):
-            if f.name == "metrics":
+            if f.name in ("metrics", "probe_view"):
                 continue
             value = getattr(self, f.name)
             if isinstance(value, (dict, list)):

@@ -14,6 +14,7 @@ import os
 import sys
 
 from harness.errors import UserError
+from harness.experiment.probes import store_cell_view
 from harness.experiment.row import CellId, CellRow
 from harness.files import TMP_PREFIX, write_atomic, write_exr
 
@@ -77,8 +78,8 @@ def node_name() -> str:
 
 def store_cell(out, exp, desc, m, run, seed, key, result: CellRow, conv, image, ref_meta, prov,
                node: str | None = None) -> dict:
-    """Write a finished cell: its image, snapshots and (last: the commit point of the cell) its JSON
-    file, each atomically; the row is the cell's result with where and on what it ran
+    """Write a finished cell: its image, snapshots, learned-distribution maps (if taken) and (last:
+    the commit point of the cell) its JSON file, each atomically; the row is the cell's result with where and on what it ran
     (:class:`CellId`). Returns that flat row."""
     ident = CellId(cell=key, experiment=exp.name, scene=desc["name"], method=m.label, method_name=m.method, run=run,
                    seed=seed, budget_kind=exp.budget_kind, budget=exp.budget, training_fraction=exp.training_fraction,
@@ -95,6 +96,7 @@ def store_cell(out, exp, desc, m, run, seed, key, result: CellRow, conv, image, 
         if snapshot is not None:
             write_exr(os.path.join(out, "images", "snapshots", f"{desc['name']}_{m.label}_seed{seed}_spp{c['spp']}.exr"),
                       snapshot, {"cell": key, "spp": c["spp"], "seconds": c["seconds"]})
+    store_cell_view(out, desc["name"], m.label, seed, result.probe_view)
     write_atomic(os.path.join(out, "cells", f"{key}.json"), json.dumps({"row": row, "convergence": conv}))
     return row
 
