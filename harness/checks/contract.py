@@ -24,6 +24,7 @@ from methods.base import Query, Records  # noqa: E402
 
 INV_4PI = 1.0 / (4.0 * np.pi)
 SIGNIFICANCE = 1e-5   # of the mixture χ² (see mixture_chi2 for why this low)
+QUADRATURE_TOLERANCE = 2e-3   # |∫pdf - 1| by pdf_quadrature (deterministic: its own error is below 1e-4 on the registry)
 
 
 def _unit(*v):
@@ -222,9 +223,101 @@ def pdf_integral(pdf_guide, pdf_at_uniform) -> float:
     return float(np.mean(q / (0.5 * INV_4PI + 0.5 * q)))
 
 
+def _quadrature_z_up(pdf, wo_guide=None, pdf_guide=None, side: int = 1024, sub: int = 16, max_refined: int = 4096,
+                     tolerance: float = 1e-8) -> tuple[float, int]:
+    """∫pdf over the sphere by a deterministic midpoint rule on the z-up equal-area square: ``side``²
+    cells (2^20 by default, both hemispheres, each 4π/side² sr), then the cells where a midpoint is
+    least trustworthy (at most ``max_refined``, the worst first) integrated again on a ``sub`` x ``sub``
+    grid of their own:
+
+    * a cell whose pdf differs from a neighbour's by more than ``tolerance`` of the sphere's mass over
+      its area (a bin edge or a lobe's flank inside it);
+    * a cell holding one of the guide's own samples (``wo_guide``, with their pdfs ``pdf_guide``) whose
+      pdf is more than twice the cell's centre value: a peak narrower than a cell, which a centre can
+      miss entirely. A vMF lobe at NPM's largest κ (e^15, about 2e-6 sr) is a tenth of a cell and
+      about 40 sub-cells.
+
+    One level only: refining again where samples point would refine a lobe's tails and not its core,
+    undoing the cancellation between the two that makes a midpoint rule accurate on a smooth peak
+    (measured: a κ = e^15 lobe came out 0.3 % high). PPG's and DF's bins are cells of this same square
+    at powers of two, so the rule is exact on them down to depth 14 where refined. ``pdf`` maps
+    (N, 3) float64 directions to (N,) pdfs. Returns (integral, cells refined)."""
+    from methods.blocks.sphere import dir_to_square_zup_np, square_to_dir_zup_np
+    centres = (np.arange(side) + 0.5) / side
+    uv = np.stack(np.meshgrid(centres, centres, indexing="ij"), -1).reshape(-1, 2)
+    q = np.asarray(pdf(square_to_dir_zup_np(uv)), np.float64).reshape(side, side)
+    area = 4.0 * np.pi / side ** 2
+    jump = np.zeros_like(q)
+    d = np.abs(np.diff(q, axis=0))                 # along u (z): no wrap
+    jump[:-1] = np.maximum(jump[:-1], d)
+    jump[1:] = np.maximum(jump[1:], d)
+    d = np.abs(np.roll(q, -1, axis=1) - q)         # along v (azimuth): wraps
+    score = np.maximum(jump, np.maximum(d, np.roll(d, 1, axis=1))).ravel() * area
+    score[score <= tolerance] = 0.0
+    q = q.ravel()
+    if wo_guide is not None and len(wo_guide):
+        cell = np.minimum((dir_to_square_zup_np(np.asarray(wo_guide, np.float64)) * side).astype(np.int64), side - 1)
+        k = cell[:, 0] * side + cell[:, 1]
+        score[k[np.asarray(pdf_guide, np.float64) > 2.0 * q[k]]] = np.inf
+    order = np.argsort(score)[::-1][:max_refined]
+    order = order[score[order] > 0]
+    total = float(q.sum() * area)
+    if len(order):
+        i, j = np.divmod(order, side)
+        off = (np.arange(sub) + 0.5) / (sub * side)
+        du, dv = (g.ravel() for g in np.meshgrid(off, off, indexing="ij"))
+        fine = np.stack([(i[:, None] / side + du[None]).ravel(), (j[:, None] / side + dv[None]).ravel()], -1)
+        q_fine = np.asarray(pdf(square_to_dir_zup_np(fine)), np.float64).reshape(len(order), -1).mean(axis=1)
+        total += float((q_fine - q[order]).sum() * area)
+    return total, int(len(order))
+
+
+def pdf_quadrature(pdf, wo_guide=None, pdf_guide=None, **grid) -> tuple[float, int]:
+    """∫pdf over the sphere, deterministic (:func:`_quadrature_z_up`, ``grid`` its options), in the
+    world's z-up frame unless the guide's samples crowd its poles, where the square's cells are
+    slivers whose centres sit far from the pole (a lobe collapsed onto +z, as a guide may learn on an
+    axis-aligned normal, fell between every centre): then in the x-up frame, if its poles are emptier.
+    Exact on PPG's and DF's bins in the z-up frame (they are its cells)."""
+    if wo_guide is None or not len(wo_guide):
+        return _quadrature_z_up(pdf, **grid)
+    wo_guide = np.asarray(wo_guide, np.float64)
+    side = grid.get("side", 1024)
+    near_pole = 1.0 - 4.0 / side   # the two rows of cells at each pole
+
+    def crowd(w):
+        return float(np.mean(np.abs(w[:, 2]) > near_pole))
+    in_x_up = wo_guide[:, [1, 2, 0]]   # the frame whose z is the world's x
+    if crowd(wo_guide) <= 1e-3 or crowd(wo_guide) <= crowd(in_x_up):
+        return _quadrature_z_up(pdf, wo_guide, pdf_guide, **grid)
+    return _quadrature_z_up(lambda f: pdf(f[:, [2, 0, 1]]), in_x_up, pdf_guide, **grid)
+
+
+def divergences(guide, fit: Fit, n: int = 400_000, seed: int = 11) -> dict:
+    """How far a fit got, in nats: ``guide_from_uniform`` = KL(q ‖ u) from the guide's own samples (0 for
+    a guide still at a uniform start), ``target_from_uniform`` = KL(p ‖ u) and ``target_from_guide`` =
+    KL(p ‖ q) from uniform directions (p: the fit's target as a density), and ``captured`` =
+    1 - KL(p ‖ q) / KL(p ‖ u): the share of the target's information the guide holds (1 for q = p,
+    0 for the uniform guide, negative where q puts its mass where p has none)."""
+    rng = np.random.default_rng(seed)
+    u2 = mi.Point2f(rng.random((2, n)).astype(np.float32))
+    _, pdf_q = guide.sample(query(fit, n), u2, mi.Bool(True))
+    q = np.array(pdf_q, np.float64)
+    q = q[np.isfinite(q) & (q > 0)]
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    q_at = np.array(guide.pdf(query(fit, n), mi.Vector3f(np.ascontiguousarray(d.T, np.float32)), mi.Bool(True)), np.float64)
+    p = fit.target(d)
+    p = p / p.mean()   # p / 4π is the target's density; E_u[p] = 1
+    to_uniform = float(np.mean(p * np.log(p)))
+    to_guide = float(np.mean(p * np.log(p * INV_4PI / np.maximum(q_at, 1e-300))))
+    return {"guide_from_uniform": float(np.mean(np.log(q / INV_4PI))), "target_from_uniform": to_uniform,
+            "target_from_guide": to_guide, "captured": 1.0 - to_guide / to_uniform}
+
+
 def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significance: float = SIGNIFICANCE) -> list[str]:
     """Everything wrong with the guide's sampler and pdf at the fit's query point: the χ² of samples
-    against their pdf (:func:`mixture_chi2`), ∫pdf = 1 within 1 %, pdf(sample) equal to the
+    against their pdf (:func:`mixture_chi2`), ∫pdf = 1 within 1 % (MIS of the guide's samples and
+    uniform ones) and within 0.2 % (:func:`pdf_quadrature`), pdf(sample) equal to the
     returned pdf, no zero or non-finite pdf or sample, pdf > 0 where the target has its mass
     (all but 0.1 %)."""
     problems = []
@@ -257,6 +350,13 @@ def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significanc
         integral = pdf_integral(given, values)
         if not abs(integral - 1) < 0.01:
             problems.append(f"∫pdf = {integral:.4f}")
+
+    def pdf_np(d):   # float64 (N, 3) -> (N,), in chunks of 2^20 directions
+        return np.concatenate([np.array(pdf(mi.Vector3f(np.ascontiguousarray(d[k:k + (1 << 20)].T, np.float32))),
+                                        np.float64) for k in range(0, len(d), 1 << 20)])
+    quadrature, _ = pdf_quadrature(pdf_np, wo, given)
+    if not abs(quadrature - 1) < QUADRATURE_TOLERANCE:
+        problems.append(f"∫pdf by quadrature = {quadrature:.5f}")
     target = fit.target(d)
     if not np.all(np.isfinite(values)):
         problems.append(f"pdf not finite at {np.mean(~np.isfinite(values)):.2%} of directions")

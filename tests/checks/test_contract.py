@@ -23,7 +23,8 @@ mi = init()
 import drjit as dr  # noqa: E402
 
 import methods  # noqa: E402
-from harness.checks.contract import TARGETS, Fit, fitted, query, sampler_problems, train_on_synthetic  # noqa: E402
+from harness.checks.contract import (TARGETS, Fit, divergences, fitted, pdf_quadrature, query,  # noqa: E402
+                                     sampler_problems, train_on_synthetic)
 from helpers.guides import LobeGuide  # noqa: E402
 from harness.experiment.reference import render_native  # noqa: E402
 from harness.experiment.cell import learn_from_pass  # noqa: E402
@@ -64,9 +65,91 @@ def _cases():
 
 @pytest.mark.parametrize("name,target", list(_cases()))
 def test_sampler_matches_pdf_after_a_short_fit(name, target):
+    """What each check can see (``python -m harness stress --sensitivity``, PPG, NPM and DF-L fitted
+    on two-lights, 20 draws of 1M samples; docs/measurements.md): the χ² detects a reported pdf about
+    5 % wrong (scaled, or one hemisphere) with 95 % power; the MIS integral at 1 % misses a global
+    scale error up to 30 % (a peaked guide's weights hide it); the quadrature at 0.2 % detects a scale
+    error of 0.3-0.5 %, deterministically; pdf(sample) against pdf() a disagreement of 0.1 %."""
     fit = Fit(_box(), target)
     guide = fitted(methods.create(name), fit)
     assert sampler_problems(guide, fit) == []
+
+
+# ---- a fit that got somewhere ----------------------------------------------------------------------------
+#: the trained fit: the two-lights target (one light below the query's horizon) on a 64 x 64 film, so
+#: that batch sizes scaled by the pixel count are those of a small real render (on the 8 x 8 film
+#: NPM's and DF's steps see 128 records), and 6 passes, so that NIS (12 Adam steps in the 3-pass fit,
+#: still at its uniform start: KL(q‖u) 0.015 nats) gets 18
+TRAINED_FIT = dict(target="two-lights", res=64, passes=6)
+#: floors, in nats and in the share of the target's KL(p‖u) = 4.3 nats the guide holds; measured on
+#: the AMD CPUs (docs/measurements.md), the lowest NIS: KL(q‖u) 0.82, captured 0.53
+MIN_FROM_UNIFORM, MIN_CAPTURED = 0.4, 0.3
+TRAINED = [name for name in GUIDED if methods.create(name).needs_training]
+_TRAINED_KNOWN = {}
+
+
+@pytest.mark.parametrize("name", TRAINED)
+def test_a_trained_fit_is_far_from_uniform_and_its_sampler_matches_its_pdf(name):
+    """The χ² and integrals of the short fits above mostly test a map near the guide's start where a
+    method learns slowly (NIS); here every trained method must have moved measurably towards the
+    target (KL(q‖u) and the captured share above their floors) and still pass every sampler check."""
+    fit = Fit(_box(TRAINED_FIT["res"]), TRAINED_FIT["target"], passes=TRAINED_FIT["passes"])
+    guide = fitted(methods.create(name), fit)
+    div = divergences(guide, fit)
+    assert div["guide_from_uniform"] >= MIN_FROM_UNIFORM and div["captured"] >= MIN_CAPTURED, (name, div)
+    assert sampler_problems(guide, fit) == []
+
+
+# ---- every option that changes a sampler -----------------------------------------------------------------
+#: options, beyond the registry's entries, under which a guide samples or evaluates another function:
+#: NIS's U-Net conditioner with a learned selection probability (the ``gpu`` preset: the ``pick=None``
+#: path), its ``df-protocol`` preset, piecewise-linear couplings; the host (torch) inference of every
+#: neural method, the reference its in-kernel twin must match; DF's one-blob inputs (the Fig. 4 pair)
+VARIANTS = [("nis", {"preset": "gpu"}), ("nis", {"preset": "df-protocol"}), ("nis", {"coupling": "pl"}),
+            ("nis", {"inference": "torch"}), ("npm", {"inference": "torch"}), ("df-l", {"inference": "torch"}),
+            ("df-l", {"inputs": "one-blob"})]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,overrides", VARIANTS, ids=[f"{n}-{'-'.join(map(str, o.values()))}" for n, o in VARIANTS])
+@pytest.mark.parametrize("target", ["two-lights", "grazing-lobe"])
+def test_every_sampler_changing_option_meets_the_contract(name, overrides, target):
+    fit = Fit(_box(), target)
+    guide = fitted(methods.create(name, overrides), fit)
+    assert sampler_problems(guide, fit) == []
+
+
+# ---- the quadrature ---------------------------------------------------------------------------------------
+def _vmf(axis, kappa):
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+
+    def pdf(d):   # the exponent as -κ|μ - ω|²/2: no cancellation at large κ
+        return kappa / (2 * np.pi * -np.expm1(-2 * kappa)) * np.exp(-0.5 * kappa * np.sum((d - axis) ** 2, axis=1))
+    return pdf, axis
+
+
+@pytest.mark.parametrize("axis", [(0.0, 0.0, 1.0), (0.3, 0.5, 0.8), (1.0, 0.2, 0.04)], ids=["pole", "generic", "grazing"])
+def test_quadrature_integrates_a_lobe_far_narrower_than_its_cells(axis):
+    """A vMF lobe at κ = e^15 (2e-6 sr, a tenth of a grid cell) integrates to 1 within 1e-4 with the
+    guide's samples to point at it, wherever it sits; on the square's pole, where its cells are slivers
+    whose centres lie far from the pole, the grid alone misses it (the frame switch finds it); a pdf
+    0.3 % too high everywhere is out of the check's 0.2 %."""
+    from harness.checks.contract import QUADRATURE_TOLERANCE
+    kappa = float(np.exp(15.0))
+    pdf, mu = _vmf(axis, kappa)
+    rng = np.random.default_rng(3)   # samples of the lobe: tangent-plane Gaussian of variance 1/κ
+    t = np.cross(mu, [0.3, -0.7, 0.2])
+    t /= np.linalg.norm(t)
+    b = np.cross(mu, t)
+    x = rng.normal(size=(20_000, 2)) / np.sqrt(kappa)
+    wo = mu + x[:, :1] * t + x[:, 1:] * b
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    integral, _ = pdf_quadrature(pdf, wo, pdf(wo))
+    assert abs(integral - 1) < 1e-4, integral
+    if axis == (0.0, 0.0, 1.0):
+        assert pdf_quadrature(pdf)[0] < 0.5   # without the samples' frame switch it is missed
+    scaled, _ = pdf_quadrature(lambda d: 1.003 * pdf(d), wo, 1.003 * pdf(wo))
+    assert not abs(scaled - 1) < QUADRATURE_TOLERANCE
 
 
 @pytest.mark.parametrize("bad", ["nan", "inf", "negative", "zero-pdf", "huge"])
