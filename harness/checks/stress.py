@@ -29,7 +29,13 @@ image, and (where the native reference is not black) unbiased: its image mean wi
 differences (pixels are independent given the guide, and each pass is unbiased given the guide
 before it, so the mean's variance is the pixel variance over the pixel count). Every case has its own
 seed (:func:`case_seed`): the five cases of :data:`ROOM_UNDER_SCALING` render one room under a change
-of units, and with one seed their z-scores were one draw repeated, not five checks.
+of units, and with one seed their z-scores were one draw repeated, not five checks. Each case is sized
+(:data:`FILM`, :data:`CASE_SPP`) so that its z-test detects a 1 % bias of the image mean with 80 %
+power, and its row says the bias it can see (:func:`detectable_bias`); the mirror room needs 16,384
+spp for that, the sun 256, the others 64.
+
+``door-poisoned`` trains on a real scene's records instead of synthetic ones: the door's own
+training passes, 1 % of each pass's records given a NaN radiance and 1 % a zero pdf.
 
 Writes ``<out>/table.md`` and ``<out>/table.csv`` (method x case: ``pass`` or ``FAIL``, with the
 counts); ``--quick`` runs a subset (the fast test suite uses it). Methods that do not train (PT) have
@@ -53,11 +59,12 @@ RECORD_CASES = {  # name -> (kind, share of each pass, passes)
     "zero-pdf-1%": ("zero-pdf", 0.01, 3), "subnormal-pdf-1%": ("subnormal-pdf", 0.01, 3),
     "huge-0.1%": ("huge", 0.001, 3), "all-nan-pass": ("nan", 1.0, 3), "seam-pole": ("seam-pole", 0.2, 3),
     "long-training": (None, 0.0, 24), "max-lr-long": (None, 0.0, 24),
+    "door-poisoned": ("nan", 0.01, 3),   # the door's own records, a share made NaN (Li) and zero (pdf)
 }
 UNUSABLE = {"nan", "inf", "zero-pdf"}  # no method can learn from these: each must be counted
 SCENE_CASES = ("no-emitter", "delta-only", "environment-only", "single-triangle", "light-1e-6", "light-1e6",
                "sun-1e-4sr", "tiny-light", "scale-1e-3", "scale-1e4", "far-from-origin", "grazing-camera")
-QUICK = ("nan-1%", "all-nan-pass", "zero-pdf-1%", "no-emitter", "light-1e6")
+QUICK = ("nan-1%", "all-nan-pass", "zero-pdf-1%", "door-poisoned", "no-emitter", "light-1e6")
 #: the cases that render one room under a change of units (its light's scale, the scene's size or
 #: place): the same estimate were they drawn with one seed, so each case has its own (:func:`case_seed`)
 ROOM_UNDER_SCALING = ("light-1e-6", "light-1e6", "scale-1e-3", "scale-1e4", "far-from-origin")
@@ -68,6 +75,7 @@ def case_seed(case: str) -> int:
     so the five room-under-scaling cases are five independent draws, not one draw five times."""
     return 3 + 101 * SCENE_CASES.index(case)
 Z_MAX = 3.0  # unbiasedness: |image mean - reference mean| within 3 standard errors
+Z_POWER = 0.8416  # the normal quantile of 80 %: a bias of (Z_MAX + Z_POWER) standard errors fires 4 times in 5
 
 
 # ---- guide state -------------------------------------------------------------------------------------
@@ -118,6 +126,8 @@ def record_case(method: str, case: str, long_passes: int = 24, factory: str | No
     from harness.checks import contract
     from harness.render.tracer import Tracer, TracerConfig
     kind, share, passes = RECORD_CASES[case]
+    if case == "door-poisoned":
+        return door_record_case(method, share, passes, factory)
     if case in ("long-training", "max-lr-long"):
         passes = long_passes
     guide0 = methods.create(factory or method)
@@ -155,6 +165,60 @@ def record_case(method: str, case: str, long_passes: int = 24, factory: str | No
     if not np.all(np.isfinite(image)):
         problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
     return Outcome(not problems, "; ".join([counts] + problems))
+
+
+def door_record_case(method: str, share: float, passes: int, factory: str | None = None) -> Outcome:
+    """Training on a real scene's records with poison in them: the door at 48 x 27, ``passes``
+    training passes of 4 spp through the tracer, and in each pass's records a ``share`` with a NaN
+    incident radiance and another with a zero pdf (unusable for any method: every one must be
+    counted), then the same health checks as the synthetic cases (state, sampler at the scene's
+    centre, image)."""
+    import mitsuba as mi
+
+    import methods
+    from harness.checks import contract
+    from harness.experiment.cell import learn_from_pass
+    from harness.render import loading
+    from harness.render.tracer import Tracer, TracerConfig
+    guide0 = methods.create(factory or method)
+    if not guide0.needs_training:
+        return Outcome(None, "does not train")
+    scene = loading.load("door", 48, 27)[0]
+    tracer = Tracer(scene, TracerConfig(), guide0)
+    guide = tracer.guide
+    rng = np.random.default_rng(17)
+    injected = rejected = records = 0
+    try:
+        for i in range(passes):
+            res = tracer.render_pass(4, 300 + i, collect=True, moments=guide.image_moments)
+            rec = res.records
+            n = rec.size
+            pick = rng.random(n)
+            nan_rows, zero_rows = pick < share, (pick >= share) & (pick < 2 * share)
+            Li = np.array(rec.Li, np.float32)            # (3, n)
+            Li[:, nan_rows] = np.nan
+            rec.Li = mi.Color3f(Li)
+            pdf = np.array(rec.pdf, np.float32)
+            pdf[zero_rows] = 0.0
+            rec.pdf = mi.Float(pdf)
+            injected += int(nan_rows.sum() + zero_rows.sum())
+            records += n
+            rejected += learn_from_pass(guide, res).rejected
+        guide.end_training()
+    except Exception as exc:  # noqa: BLE001 - a crash is the finding
+        return Outcome(False, f"update raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+    problems = []
+    if rejected < injected:
+        problems.append(f"only {rejected} of {injected} unusable records counted")
+    bad_state = nonfinite_state(guide)
+    if bad_state:
+        problems.append("non-finite state: " + ", ".join(bad_state[:3]))
+    problems += sampler_health(guide, contract.Fit(scene, "two-lights"))
+    image = tracer.render_pass(4, 11).image
+    if not np.all(np.isfinite(image)):
+        problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
+    detail = f"{records} door records, {injected} poisoned, {rejected} rejected"
+    return Outcome(not problems, "; ".join([detail] + problems))
 
 
 def sampler_health(guide, fit, n: int = 100_000) -> list[str]:
@@ -212,7 +276,15 @@ def _box():
 
 
 # ---- scene cases -------------------------------------------------------------------------------------
-def _camera(mi, origin, target, w=24, h=16, fov=50, units=1.0):
+FILM = (48, 32)   # every scene case's image: with CASE_SPP, sized to see a 1 % bias of its mean (detectable_bias)
+#: the spp budget of a case's cell (half of it training; its native reference has 4x, at least 1024):
+#: the sun's image is dominated by rare paths that find the 1e-4 sr disk, the mirror room's by the few
+#: pixels that see the lamp through a chain of mirrors (no method guides there: every vertex is delta)
+CASE_SPP = {"sun-1e-4sr": 256, "delta-only": 16384}
+DEFAULT_SPP = 64
+
+
+def _camera(mi, origin, target, w=FILM[0], h=FILM[1], fov=50, units=1.0):
     """``units``: the scene's scale, applied to the clip planes as a user of a scaled scene would."""
     return {"type": "perspective", "fov": fov, "near_clip": 1e-2 * units, "far_clip": 1e4 * units,
             "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=target, up=[0, 1, 0]),
@@ -320,7 +392,10 @@ def _triangle_obj() -> str:
     return path
 
 
-def scene_case(method: str, case: str, overrides: dict | None = None, spec=None) -> Outcome:
+def case_images(method: str, case: str, overrides: dict | None = None, spec=None, seed: int | None = None):
+    """One scene case's cell: (row, image, native reference, the light's scale), or an Outcome naming
+    why there is none (the scene did not load, the cell raised). ``seed``: the cell's run seed
+    (default :func:`case_seed`; the reference keeps the case's)."""
     mi = init()
     from harness.experiment import cell, config
     from harness.experiment.reference import render_native
@@ -329,16 +404,25 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
         scene = mi.load_dict(d)
     except Exception as exc:  # noqa: BLE001
         return Outcome(False, f"scene did not load: {exc}")
-    exp = _tiny_experiment()
+    exp = _tiny_experiment(CASE_SPP.get(case, DEFAULT_SPP))
     spec = spec or config.MethodSpec(method, method, overrides or {})
-    seed = case_seed(case)
     if case not in _REFERENCES:  # one native reference per case, shared by every method
-        _REFERENCES[case] = render_native(scene, 7, 256, progress=False, seed_offset=(1 << 20) + 4096 * seed)
+        _REFERENCES[case] = render_native(scene, 7, max(1024, 4 * exp.budget), progress=False,
+                                          seed_offset=(1 << 20) + 4096 * case_seed(case))
+    seed = case_seed(case) if seed is None else seed
     ref = _REFERENCES[case]
     try:
         row, _, image = cell.run_cell(exp, scene, ref, spec, seed=seed)
     except Exception as exc:  # noqa: BLE001 - a crash is the finding
         return Outcome(False, f"raised {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+    return row, image, ref, scale
+
+
+def scene_case(method: str, case: str, overrides: dict | None = None, spec=None) -> Outcome:
+    got = case_images(method, case, overrides, spec)
+    if isinstance(got, Outcome):
+        return got
+    row, image, ref, scale = got
     problems = []
     if not np.all(np.isfinite(image)):
         problems.append(f"{int(np.sum(~np.isfinite(image)))} non-finite pixels")
@@ -351,8 +435,17 @@ def scene_case(method: str, case: str, overrides: dict | None = None, spec=None)
             problems.append(f"biased: image mean {mean_img:.4g} vs native {mean_ref:.4g}, z = {z:.2f}")
     elif float(np.mean(image)) != 0:
         problems.append(f"black scene rendered with mean {float(np.mean(image)):.3g}")
-    lost = f"{row.n_nonfinite_samples} non-finite samples" + (f", z = {z:+.2f}" if z is not None else "")
+    lost = f"{row.n_nonfinite_samples} non-finite samples" + (
+        f", z = {z:+.2f}, detects a {detectable_bias(image, ref):.1%} bias" if z is not None else "")
     return Outcome(not problems, "; ".join([lost] + problems))
+
+
+def detectable_bias(image: np.ndarray, ref: np.ndarray) -> float:
+    """The relative bias of the image mean this case's z-test detects with 80 % power:
+    (:data:`Z_MAX` + :data:`Z_POWER`) standard errors of the mean difference over the reference's mean."""
+    diff = (np.asarray(image, np.float64) - np.asarray(ref, np.float64)).mean(axis=-1).ravel()
+    mean_ref = float(np.mean(ref))
+    return float((Z_MAX + Z_POWER) * diff.std(ddof=1) / np.sqrt(diff.size) / mean_ref) if mean_ref > 0 else float("nan")
 
 
 def z_score(image: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
@@ -365,23 +458,25 @@ def z_score(image: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     return float(z), float(np.mean(image))
 
 
-_EXP = None
+_EXPERIMENTS: dict = {}   # spp budget -> the case cells' experiment
 _REFERENCES: dict = {}
 
 
-def _tiny_experiment():
-    global _EXP
-    if _EXP is None:
+def _tiny_experiment(spp: int = DEFAULT_SPP):
+    """The case cells' experiment at an spp budget: 16 passes at most (4 spp each below 64)."""
+    if spp not in _EXPERIMENTS:
         import tempfile
 
         from harness.experiment import config
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "stress.yaml")
             with open(path, "w") as fh:
-                fh.write("name: stress\nscenes: [cornell-box]\nmethods: [pt]\nbudget: {spp: 16}\nspp_per_pass: 4\n"
-                         "training_fraction: 0.5\nruns: 1\nwidth: 24\nheight: 16\n")
-            _EXP = config.load(path)
-    return _EXP
+                fh.write(f"name: stress\nscenes: [cornell-box]\nmethods: [pt]\nbudget: {{spp: {spp}}}\n"
+                         f"spp_per_pass: {max(4, spp // 16)}\n"
+                         f"training_fraction: 0.5\nruns: 1\nwidth: {FILM[0]}\nheight: {FILM[1]}\n"
+                         "metrics: {probe_view: false}\n")
+            _EXPERIMENTS[spp] = config.load(path)
+    return _EXPERIMENTS[spp]
 
 
 # ---- the command -------------------------------------------------------------------------------------

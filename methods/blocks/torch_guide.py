@@ -319,11 +319,13 @@ class TorchGuide(Guide):
 
     def usable_records(self, r: dict, max_depth: int, finite_fields) -> tuple:
         """(mask of the records to train on, count dropped): vertices below ``max_depth`` whose
-        ``finite_fields`` are finite and whose pdf is > 0."""
+        ``finite_fields`` are finite and whose pdf is > 0. Every unusable record is counted, at any
+        depth: the depth limit is the method's choice, a NaN beyond it is still a record lost (a
+        poisoned door pass showed 13 % of DF's bad records uncounted when only those below it were)."""
         torch = self.torch
         keep = r["bounce"].long() < max_depth
         ok = torch.isfinite(r["pdf"]) & (r["pdf"] > 0)
         for name in finite_fields:
             x = r[name]
             ok &= torch.isfinite(x).all(dim=1) if x.ndim == 2 else torch.isfinite(x)
-        return keep & ok, int((keep & ~ok).sum())
+        return keep & ok, int((~ok).sum())

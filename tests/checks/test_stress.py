@@ -26,6 +26,10 @@ def test_quick_stress_table_fails_the_fragile_guide_and_passes_the_sound_ones(tm
         for case in ("no-emitter", "light-1e6"):
             assert verdict[(method, case)] == True, (method, case, df.detail.tolist())  # noqa: E712
     assert verdict[("ppg", "nan-1%")] == True and verdict[("ppg", "all-nan-pass")] == True  # noqa: E712
+    assert verdict[("ppg", "door-poisoned")] == True and verdict[("fragile", "door-poisoned")] == False  # noqa: E712
+    for case in ("no-emitter", "light-1e6"):   # each scene case states the bias it can see
+        detail = df[(df.method == "pt") & (df.case == case)].detail.iloc[0]
+        assert (case == "no-emitter") or "detects a" in detail, detail
     md = open(f"{out}/table.md").read()
     assert "| fragile |" in md and "FAIL" in md and "bad records" in md
 
@@ -77,3 +81,13 @@ def test_every_scene_case_has_its_own_seed():
     seeds = [stress.case_seed(c) for c in stress.SCENE_CASES]
     assert len(set(seeds)) == len(seeds)
     assert set(stress.ROOM_UNDER_SCALING) <= set(stress.SCENE_CASES)
+
+
+def test_a_scene_case_detects_a_1_percent_bias_of_its_image_mean():
+    """Sized so that a 1 % bias fires with 80 % power ((Z_MAX + 0.84) standard errors); the case's own
+    PT image made 1 % too bright and 1 % too dark both fail its z-test, the image itself passes."""
+    row, image, ref, _ = stress.case_images("pt", "light-1e6")
+    assert stress.detectable_bias(image, ref) <= 0.01
+    assert abs(stress.z_score(image, ref)[0]) <= stress.Z_MAX
+    for biased in (1.01, 0.99):
+        assert abs(stress.z_score(image * biased, ref)[0]) > stress.Z_MAX, biased
