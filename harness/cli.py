@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", help="output folder (default results/stress)")
     st.add_argument("--robustness", action="store_true", help="also the harness's own cases: 30+ bad inputs, "
                     "SIGKILL and resume, corrupt cells, a read-only and a full disk (a few minutes)")
+    st.add_argument("--sensitivity", action="store_true", help="instead of the cases: the smallest pdf error each "
+                    "sampler check of the contract detects with 95%% power, on fitted guides made wrong on purpose")
 
     rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
     rep.add_argument("folder")
@@ -181,6 +183,11 @@ def main(argv=None) -> int:
             return 0
         if args.command == "stress":
             from harness.checks import stress
+            if args.sensitivity:
+                from harness.checks import sensitivity
+                folder = sensitivity.run_sensitivity(tuple(args.methods or ("ppg", "npm", "df-l")), out=args.out)
+                print(f"sensitivity table: {folder}/sensitivity.md (.csv)")
+                return 0
             folder = stress.run_stress(args.methods, quick=args.quick, out=args.out, long_passes=args.long,
                                        robustness=args.robustness)
             print(f"stress table: {folder}/table.md (.csv)")
