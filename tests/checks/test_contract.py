@@ -67,9 +67,10 @@ def _cases():
 def test_sampler_matches_pdf_after_a_short_fit(name, target):
     """What each check can see (``python -m harness stress --sensitivity``, PPG, NPM and DF-L fitted
     on two-lights, 20 draws of 1M samples; docs/measurements.md): the χ² detects a reported pdf about
-    5 % wrong (scaled, or one hemisphere) with 95 % power; the MIS integral at 1 % misses a global
-    scale error up to 30 % (a peaked guide's weights hide it); the quadrature at 0.2 % detects a scale
-    error of 0.3-0.5 %, deterministically; pdf(sample) against pdf() a disagreement of 0.1 %."""
+    5 % wrong (scaled, or one hemisphere) with 95 % power; the MIS integral at 1 % a global scale error
+    of 5-10 % (NPM, DF-L) and none up to 30 % (PPG: a peaked guide's weights hide it); the quadrature
+    at 0.2 % a scale error of 0.2-0.3 % and a one-hemisphere error of 0.3-0.5 %, deterministically;
+    pdf(sample) against pdf() a disagreement of 0.1 %."""
     fit = Fit(_box(), target)
     guide = fitted(methods.create(name), fit)
     assert sampler_problems(guide, fit) == []
