@@ -237,6 +237,7 @@ def _finish_cell(exp, ref, tracer, cell: _CellTally, overrides: dict, mseed: int
         method_seed=mseed, effective=tracer.effective(), method_config=dict(overrides),
         # the guide's own counters (steps, skipped steps, zeroed gradients, ...), so they reach the results
         guide_summary=guide.summary(),
+        method_settings={k: v for k, v in dataclasses.asdict(guide.config).items() if k != "seed"},
         seconds_warmup=cell.warmup_seconds, seconds_wall=time.perf_counter() - cell.started)
     return row, cell.conv, final
 

@@ -372,9 +372,21 @@ def _validate_components(exp: Experiment, where: str) -> None:
             raise UserError(f"reference for '{scene}' in {where} does not exist: {ref}")
 
 
+def method_settings(spec: MethodSpec, overrides: dict) -> dict:
+    """The method's whole config as a cell runs it: its Config's defaults, the registry entry's, then
+    ``overrides``; without ``seed``, which each run sets. In the cell key, so a changed default makes
+    new cells (and marks a published experiment stale) instead of reusing the old ones."""
+    import methods
+    from methods.base import make_config
+    settings = dataclasses.asdict(make_config(methods.get(spec.method).Config,
+                                              {**methods.defaults(spec.method), **overrides}))
+    settings.pop("seed", None)
+    return settings
+
+
 def cell_key(exp: Experiment, scene_key: str, spec: MethodSpec, seed: int, method_config: dict) -> str:
     """Hash of everything that affects a cell's result (not the commit: code changes that alter results
-    bump ``RESULT_SCHEMA``)."""
+    bump ``RESULT_SCHEMA``); ``method_config`` is the sweep's :func:`method_settings`."""
     payload = {"schema": RESULT_SCHEMA, "scene": scene_key, "method": spec.method, "config": method_config,
                "seed": seed, "budget": [exp.budget_kind, exp.budget], "training": exp.training_fraction,
                "res": [exp.width, exp.height, exp.scale], "spp_per_pass": exp.spp_per_pass, "tracer": exp.tracer,
@@ -383,5 +395,6 @@ def cell_key(exp: Experiment, scene_key: str, spec: MethodSpec, seed: int, metho
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
-RESULT_SCHEMA = 3  # 2: PPG box directional filter by default, guide-chosen image combinations;
-# 3: method seeds from the run seed, time budgets planned to end on the budget
+RESULT_SCHEMA = 4  # 2: PPG box directional filter by default, guide-chosen image combinations;
+# 3: method seeds from the run seed, time budgets planned to end on the budget; 4: the method's whole
+# config (its defaults resolved, method_settings) in the key, not only the overrides

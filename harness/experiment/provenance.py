@@ -50,13 +50,17 @@ def gpu_model() -> str:
 
 
 def git_revision() -> dict:
-    """Commit and dirty flag of the checkout this code runs from (None outside git)."""
+    """Commit and dirty flag of the checkout this code runs from (None outside git); dirty means
+    tracked files outside ``results/`` differ from the commit."""
     import subprocess
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        # results/ is output: a published experiment's tracked tables, rewritten by the sweep that
+        # publishes the next one, do not make that sweep's code dirty
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                     ":(exclude)results"], cwd=root,
                                     capture_output=True, text=True, timeout=10).stdout.strip())
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}

@@ -58,6 +58,9 @@ class CellRow:
     # the learned-distribution view (harness.experiment.probes), taken after the timed passes
     seconds_probes: float = 0.0              # what it cost
     probe_view: Any = None                   # its maps (arrays, stored beside the cell, not in the row)
+    # the method's whole config, defaults resolved, without the seed (config.method_settings): what a
+    # stale published cell is compared with to say which defaults changed
+    method_settings: dict = dataclasses.field(default_factory=dict)
 
     @property
     def relmse(self) -> float:

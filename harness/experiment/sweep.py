@@ -91,9 +91,9 @@ def sweep_cells(exp, loaded: list) -> list[tuple]:
     cells = []
     for spec, scene, desc, given in loaded:
         for m in exp.methods:
-            overrides = config_mod.method_overrides(m, exp.method_defaults)
+            settings = config_mod.method_settings(m, config_mod.method_overrides(m, exp.method_defaults))
             for run, seed in enumerate(exp.seeds()):
-                key = config_mod.cell_key(exp, desc["key"], m, seed, overrides)
+                key = config_mod.cell_key(exp, desc["key"], m, seed, settings)
                 cells.append((spec, scene, desc, given, m, run, seed, key))
     return cells
 

@@ -73,6 +73,21 @@ def test_cell_key_changes_with_the_seed(tmp_path, make_experiment):
     assert len(keys) == 3
 
 
+def test_cell_key_changes_with_a_methods_default(monkeypatch, make_experiment):
+    """The key holds the method's whole config, defaults resolved: a changed default is a new cell, not
+    the stored one reused."""
+    import methods
+    from methods.ppg import PPG
+    exp = make_experiment(BASE.replace("methods: [pt]", "methods: [pt, ppg]"))
+
+    def keys():
+        return [c[-1] for c in sweep.sweep_cells(exp, [("cornell-box", None, {"key": "k"}, None)])]
+    before = keys()
+    monkeypatch.setitem(methods.REGISTRY, "ppg", methods.Entry("methods.ppg:PPG", {"rho": PPG.Config.rho * 2}))
+    after = keys()
+    assert before[0] == after[0] and before[1] != after[1]   # PT's cell kept, PPG's a new one
+
+
 @pytest.mark.parametrize("where", ["methods: [{method: ppg, config: {seed: 3}}]\n", "method_defaults: {seed: 3}\n"])
 def test_a_config_may_not_fix_a_methods_seed(tmp_path, where, make_experiment):
     with pytest.raises(UserError, match="seed"):
