@@ -9,9 +9,20 @@ import numpy as np
 N_CROPS = 3
 
 
+def _colour():
+    """colour-science, imported without its side effect: its import switches NumPy to 1.13-style
+    printing, which pandas' CSV writer follows, so runs.csv and table.csv came out at 12 digits after a
+    page was drawn and at full precision otherwise (a published folder's tables differed from their
+    regeneration)."""
+    options = np.get_printoptions()
+    import colour
+    np.set_printoptions(**options)
+    return colour
+
+
 def tonemap(image: np.ndarray, scale: float) -> np.ndarray:
     """Linear RGB times ``scale`` -> 8-bit sRGB (colour-science's sRGB encoding), clipped to [0, 1]."""
-    import colour
+    colour = _colour()
     x = np.clip(np.nan_to_num(image[..., :3] * scale, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
     return np.round(colour.cctf_encoding(x, function="sRGB") * 255.0).astype(np.uint8)
 
