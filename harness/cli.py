@@ -131,6 +131,15 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--sensitivity", action="store_true", help="instead of the cases: the smallest pdf error each "
                     "sampler check of the contract detects with 95%% power, on fitted guides made wrong on purpose")
 
+    pub = sub.add_parser("publish", help="run (or resume) the published experiments (configs/published.yaml) "
+                         "into results/published/, their reports, and the index of which are current or stale")
+    pub.add_argument("--only", nargs="+", metavar="NAME", help="only these published experiments")
+    pub.add_argument("--dry-run", action="store_true", help="each one's cells (done / to run, estimated time) and "
+                     "state; renders and writes nothing")
+    pub.add_argument("--quiet", action="store_true", help="no progress bars or per-run lines")
+    pub.add_argument("--manifest", default=None, help="the list of published configs (default configs/published.yaml)")
+    pub.add_argument("--out", default=None, help="the published results folder (default results/published)")
+
     rep = sub.add_parser("report", help="tables (Markdown, CSV, LaTeX), ranking and plots of an experiment folder")
     rep.add_argument("folder")
 
@@ -194,6 +203,10 @@ def main(argv=None) -> int:
             return 0
         if args.command == "report":
             return _report(args.folder)
+        if args.command == "publish":
+            from harness.report import publish
+            return publish.publish(args.manifest or publish.MANIFEST, args.out or publish.RESULTS, args.only,
+                                   dry_run=args.dry_run, quiet=args.quiet)
         if args.command == "thresholds":
             from harness.checks import regress
             path = regress.derive_thresholds(args.config, args.seeds, args.out, args.methods,

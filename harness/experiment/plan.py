@@ -141,6 +141,12 @@ def plan_experiment(exp, out: str | None = None, earlier: dict | None = None) ->
     return Plan(exp.name, out, budget, planned, references, _partial_files(out), exp.executor.get("type", "local"))
 
 
+def expected_cells(exp) -> list[tuple]:
+    """Every cell of ``exp`` with its key, as :func:`sweep.sweep_cells` lists them, the scenes described
+    and not loaded: what a published experiment's stored cells are checked against."""
+    return sweep.sweep_cells(exp, _describe_scenes(exp)[0])
+
+
 def _describe_scenes(exp):
     """(spec, scene or None, desc, given) per scene, as :func:`sweep.prepare` gives them but without loading
     a built-in scene, and each scene's film size; the given references checked as a real run checks them."""

@@ -38,6 +38,25 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
+#: the instruction-set flags that change what a CPU's kernels run (Dr.Jit's LLVM vector width, PyTorch's
+#: GEMM paths): the summary of a machine's flags beside its model
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
+             "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
+
+
+def cpu_flags() -> list[str]:
+    """The CPU's :data:`ISA_FLAGS` that /proc/cpuinfo lists ([] where it is not readable)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    have = set(line.split(":", 1)[1].split())
+                    return [f for f in ISA_FLAGS if f in have]
+    except OSError:
+        pass
+    return []
+
+
 def gpu_model() -> str:
     """The CUDA device's name, from torch when it is importable, else "GPU"."""
     try:

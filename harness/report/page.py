@@ -478,8 +478,19 @@ def write_page(folder: str, runs, summary, scenes, methods, floors) -> str:
     return path
 
 
+#: in the head of the published results' index (:mod:`harness.report.publish`), which a report of one
+#: of its experiments leaves alone: that index says each experiment's state, this one only links
+PUBLISHED_INDEX_MARK = "<meta name='generator' content='harness publish'>"
+
+
 def write_index(results: str) -> str | None:
-    """``results/index.html``: a link to every experiment folder below ``results`` with a report page."""
+    """``results/index.html``: a link to every experiment folder below ``results`` with a report page
+    (kept as it is where it is the published index)."""
+    path = os.path.join(results, "index.html")
+    if os.path.isfile(path):
+        with open(path) as fh:
+            if PUBLISHED_INDEX_MARK in fh.read(4096):
+                return path
     entries = []
     for name in sorted(os.listdir(results)):
         page = os.path.join(results, name, "report.html")
@@ -487,7 +498,6 @@ def write_index(results: str) -> str | None:
             entries.append(f"<li><a href='{_esc(name)}/report.html'>{_esc(name)}</a></li>")
     if not entries:
         return None
-    path = os.path.join(results, "index.html")
     write_atomic(path, "<!doctype html><html><head><meta charset='utf-8'><title>experiments</title></head><body>"
                        f"<h1>Experiments in {_esc(os.path.basename(os.path.abspath(results)))}</h1><ul>"
                  + "".join(entries) + "</ul></body></html>\n")

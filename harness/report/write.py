@@ -1,6 +1,13 @@
 """One experiment folder's report: its tables and plots (:mod:`harness.report.tables`), then its page
-(:mod:`harness.report.page`), both from the cells in its store."""
+(:mod:`harness.report.page`), both from the cells in its store.
+
+The page is drawn from the folder's EXR images; a published folder (:mod:`harness.report.publish`)
+keeps its page and PNGs but not the EXRs, so where no EXR is stored and a page is, the page stays
+as it was and only the tables are rewritten (from the cells, so they come out the same)."""
 from __future__ import annotations
+
+import glob
+import os
 
 from harness.errors import UserError
 from harness.experiment.store import collect_tables
@@ -18,5 +25,9 @@ def write_report(folder: str) -> dict:
     runs = runs.assign(_s=runs.scene.map(scenes.index), _m=runs.method.map(methods.index)).sort_values(
         ["_s", "_m", "seed"]).drop(columns=["_s", "_m"])
     paths, summary, floors = tables.write_tables(folder, runs, conv, scenes, methods)
-    paths["html"] = page.write_page(folder, runs, summary, scenes, methods, floors)
+    kept = os.path.join(folder, "report.html")
+    if os.path.isfile(kept) and not glob.glob(os.path.join(glob.escape(folder), "images", "*.exr")):
+        paths["html"] = kept
+    else:
+        paths["html"] = page.write_page(folder, runs, summary, scenes, methods, floors)
     return paths
