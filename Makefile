@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all reproduce thresholds bench stress gpu-wheels gpu-check clean-venv
+.PHONY: setup test test-all reproduce publish thresholds bench stress gpu-wheels gpu-check clean-venv
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) harness/render/backend.py
@@ -32,6 +32,12 @@ reproduce: $(STAMP)
 	$(PY) -m harness run configs/equal-spp.yaml configs/equal-time.yaml $(if $(DRY_RUN),--dry-run) $(ARGS)
 	@$(if $(DRY_RUN),:,echo "tables and plots: results/equal-spp/ and results/equal-time/ (table.md, table.tex, ranking.md, plots/)")
 	@$(if $(DRY_RUN),:,echo "pages: $(CURDIR)/results/equal-spp/report.html $(CURDIR)/results/equal-time/report.html (index: $(CURDIR)/results/index.html)")
+
+# the published results (configs/published.yaml) into results/published/, resumable, hours on 2 cores;
+# make publish ONLY="door-paper" for some; DRY_RUN=1: their cells and states, writing nothing
+ONLY ?=
+publish: $(STAMP)
+	$(PY) -m harness publish $(if $(ONLY),--only $(ONLY)) $(if $(DRY_RUN),--dry-run)
 
 thresholds: $(STAMP)
 	$(PY) -m harness thresholds configs/ci.yaml $(if $(METHODS),--methods $(METHODS))

@@ -200,7 +200,8 @@ def publish(manifest: str = MANIFEST, results: str = RESULTS, only=None, dry_run
                             f"{', '.join(exp.name for _, exp in entries)}")
         entries = [(p, exp) for p, exp in entries if exp.name in only]
     if dry_run:
-        plans = [plan.plan_experiment(exp, os.path.join(results, exp.name), {}) for _, exp in entries]
+        earlier: dict = {}   # a reference an earlier experiment renders is counted once
+        plans = [plan.plan_experiment(exp, os.path.join(results, exp.name), earlier) for _, exp in entries]
         for (_, exp), p in zip(entries, plans):
             print(plan.format_plan(p))
             print(f"{exp.name}: {experiment_state(exp, os.path.join(results, exp.name))['state']}")

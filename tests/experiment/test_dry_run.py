@@ -2,7 +2,6 @@
 estimate, with nothing rendered and nothing written; a bad config fails as a real run does."""
 from __future__ import annotations
 
-import hashlib
 import os
 
 import numpy as np
@@ -12,27 +11,10 @@ from harness.experiment import config, plan, reference, sweep
 
 from helpers.cli import assert_one_line_error, run
 from helpers.configs import tiny_config
+from helpers.tree import tree
 
 STORED = tiny_config(name="d", scenes="[furnace]")                     # PT, one seed: the real run
 MORE = tiny_config(name="d", scenes="[furnace]", methods="[pt, ppg]", runs=2)  # two more seeds' worth
-
-
-def tree(folder) -> dict:
-    """``folder`` and everything under it: path -> (mtime_ns, size, sha256 of a file's bytes); {} if absent."""
-    if not os.path.exists(folder):
-        return {}
-    st = os.stat(folder)
-    out = {".": (st.st_mtime_ns, st.st_size, None)}   # a file made and removed again shows in its folder's mtime
-    for where, dirs, files in os.walk(folder):
-        for name in dirs + files:
-            path = os.path.join(where, name)
-            st = os.stat(path)
-            digest = None
-            if name in files:
-                with open(path, "rb") as fh:
-                    digest = hashlib.sha256(fh.read()).hexdigest()
-            out[os.path.relpath(path, folder)] = (st.st_mtime_ns, st.st_size, digest)
-    return out
 
 
 def write(tmp_path, text, name="c.yaml") -> str:

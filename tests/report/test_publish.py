@@ -1,0 +1,117 @@
+"""``harness publish``: a published folder regenerates its tables byte for byte without its EXRs, the
+index marks an experiment stale when a method's default changes, a dry run writes nothing, and git
+keeps exactly what publish keeps."""
+from __future__ import annotations
+
+import glob
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from harness import cli
+from harness.experiment import config
+from harness.report import publish
+
+from helpers.configs import tiny_config
+from helpers.tree import tree
+
+TINY = "# A tiny published-style experiment: PT and PPG on the Cornell box.\n" + tiny_config(
+    name="tiny", methods="[pt, ppg]")
+REGENERATED = ("table.md", "table.csv", "table.tex", "ranking.md", "runs.csv", "convergence.csv", "report.html")
+
+
+def manifest(tmp) -> str:
+    (tmp / "tiny.yaml").write_text(TINY)
+    (tmp / "published.yaml").write_text("experiments:\n  - tiny.yaml\n")
+    return str(tmp / "published.yaml")
+
+
+def sums(folder) -> dict:
+    out = {}
+    for where, _, files in os.walk(folder):
+        for name in files:
+            path = os.path.join(where, name)
+            with open(path, "rb") as fh:
+                out[os.path.relpath(path, folder)] = hashlib.sha256(fh.read()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def published(tmp_path_factory):
+    """(manifest, results folder) of the tiny experiment published once."""
+    tmp = tmp_path_factory.mktemp("publish")
+    path = manifest(tmp)
+    assert publish.publish(path, str(tmp / "results"), quiet=True) == 0
+    return path, str(tmp / "results")
+
+
+def test_a_published_folder_regenerates_its_tables_byte_for_byte(published, tmp_path):
+    _, results = published
+    copy = tmp_path / "results"
+    shutil.copytree(results, copy)
+    folder = copy / "tiny"
+    for exr in glob.glob(str(folder / "**" / "*.exr"), recursive=True):   # what git does not keep
+        os.unlink(exr)
+    before = sums(copy)
+    # its own process, as a reader runs it: this one has imported what drawing the page imports
+    subprocess.run([sys.executable, "-m", "harness", "report", str(folder)], cwd=config.ROOT, check=True,
+                   capture_output=True)
+    after = sums(copy)
+    for name in REGENERATED:
+        assert after[f"tiny/{name}"] == before[f"tiny/{name}"], name
+    assert after["index.html"] == before["index.html"]     # the published index, not the plain list
+    assert after == before
+
+
+def test_the_index_marks_an_experiment_stale_when_a_methods_default_changes(published, monkeypatch, tmp_path):
+    path, results = published
+    results = shutil.copytree(results, tmp_path / "results")
+    rows = {r["experiment"]: r for r in publish.index_rows(path, results)}
+    assert rows["tiny"]["state"] == "current" and rows["tiny"]["cells"] == "2/2"
+    import methods
+    from methods.ppg import PPG
+    monkeypatch.setitem(methods.REGISTRY, "ppg", methods.Entry("methods.ppg:PPG", {"rho": PPG.Config.rho * 2}))
+    row = publish.index_rows(path, results)[0]
+    assert row["state"].startswith("stale (ppg's defaults changed (rho: 0.01 -> 0.02))"), row["state"]
+    assert row["cells"] == "1/2"     # PT's cell is still current
+    readme, index = publish.write_index(path, str(results))
+    assert "| [tiny](tiny/report.html) | stale (ppg's defaults changed" in open(readme).read()
+    assert "stale (ppg&#x27;s defaults changed" in open(index).read()
+
+
+def test_the_index_says_config_changed(published, tmp_path):
+    path, results = published
+    (tmp_path / "tiny.yaml").write_text(TINY.replace("runs: 1", "runs: 2").replace("{spp: 16}", "{spp: 32}"))
+    (tmp_path / "published.yaml").write_text("experiments:\n  - tiny.yaml\n")
+    row = publish.index_rows(str(tmp_path / "published.yaml"), results)[0]
+    assert row["state"] == "stale (config changed: budget 16 spp -> 32 spp)", row["state"]
+    assert row["cells"] == "0/4"
+
+
+def test_publish_dry_run_writes_nothing(tmp_path, capsys):
+    from harness.experiment import reference
+    path = manifest(tmp_path)
+    results = tmp_path / "results"
+    watched = {"tmp": str(tmp_path), "references": reference.DEFAULT_DIR}
+    before = {k: tree(v) for k, v in watched.items()}
+    assert cli.main(["publish", "--manifest", path, "--out", str(results), "--dry-run"]) == 0
+    assert {k: tree(v) for k, v in watched.items()} == before
+    out = capsys.readouterr().out
+    assert "tiny: 2 cells, 0 done, 2 to run" in out and "tiny: not run" in out
+
+
+def test_git_keeps_exactly_what_publish_keeps(published):
+    """.gitignore and :data:`publish.KEPT` name the same files of a published folder."""
+    _, results = published
+    folder = os.path.join(results, "tiny")
+    names = sorted(os.path.relpath(os.path.join(w, f), folder) for w, _, fs in os.walk(folder) for f in fs)
+    assert any(n.endswith(".exr") for n in names) and any(n.startswith("probes") for n in names)
+    paths = [f"results/published/tiny/{n}" for n in names]
+    ignored = set(subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=config.ROOT,
+                                 capture_output=True, text=True).stdout.split())
+    kept = {p for p in paths if p not in ignored}
+    assert kept == {f"results/published/tiny/{n}" for n in publish.kept_files(folder)}
