@@ -38,6 +38,25 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
+#: the instruction-set flags that change what a CPU's kernels run (Dr.Jit's LLVM vector width, PyTorch's
+#: GEMM paths): the summary of a machine's flags beside its model
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_vnni",
+             "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
+
+
+def cpu_flags() -> list[str]:
+    """The CPU's :data:`ISA_FLAGS` that /proc/cpuinfo lists ([] where it is not readable)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    have = set(line.split(":", 1)[1].split())
+                    return [f for f in ISA_FLAGS if f in have]
+    except OSError:
+        pass
+    return []
+
+
 def gpu_model() -> str:
     """The CUDA device's name, from torch when it is importable, else "GPU"."""
     try:
@@ -50,13 +69,17 @@ def gpu_model() -> str:
 
 
 def git_revision() -> dict:
-    """Commit and dirty flag of the checkout this code runs from (None outside git)."""
+    """Commit and dirty flag of the checkout this code runs from (None outside git); dirty means
+    tracked files outside ``results/`` differ from the commit."""
     import subprocess
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        # results/ is output: a published experiment's tracked tables, rewritten by the sweep that
+        # publishes the next one, do not make that sweep's code dirty
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                     ":(exclude)results"], cwd=root,
                                     capture_output=True, text=True, timeout=10).stdout.strip())
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
