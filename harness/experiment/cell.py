@@ -100,8 +100,8 @@ class _CellTally:
     """What a cell has done so far: its clock and time split, passes, samples and image sums."""
     pending_spp: list                       # convergence checkpoints not reached yet
     pending_sec: list
-    started: float                          # perf_counter at the cell's start, warm-up included
-    warmup_seconds: float                   # the warm-up this cell ran (0: its configuration was warm)
+    started: float = dataclasses.field(default_factory=time.perf_counter)  # the cell's start, warm-up included
+    warmup_seconds: float = 0.0             # the warm-up this cell ran (0: its configuration was warm)
     clock: Clock = dataclasses.field(default_factory=Clock)
     times: dict = dataclasses.field(default_factory=lambda: {"inference": 0.0, "training": 0.0, "cache": 0.0,
                                                              "training_phase": 0.0})

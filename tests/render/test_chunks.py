@@ -17,8 +17,11 @@ mi = init()
 
 @pytest.fixture(scope="module")
 def room():
-    """24x16, box filter (a pixel's value is its own samples only), an area light."""
-    return mi.load_dict(stress.scene_dict(mi, "light-1e-6")[0])
+    """24x16 (not the stress case's own size: the chunk counts below are of 384 pixels), box filter (a
+    pixel's value is its own samples only), an area light."""
+    d = stress.scene_dict(mi, "light-1e-6")[0]
+    d["sensor"]["film"].update(width=24, height=16)
+    return mi.load_dict(d)
 
 
 def test_first_chunk_is_the_whole_pass_and_lanes_stay_global(room):
