@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import glob
 import os
 import subprocess
 import sys
@@ -32,10 +33,16 @@ def write(tmp_path, text, name="c.yaml"):
 
 # ---- configs and bad input ---------------------------------------------------------------------------
 def test_every_shipped_config_loads():
-    """Each YAML in configs/ (but the thresholds file) parses, validates and names methods that construct."""
-    names = sorted(f for f in os.listdir(os.path.join(ROOT, "configs"))
-                   if f.endswith(".yaml") and f != "ci-thresholds.yaml")
-    assert "fig4-pair.yaml" in names and "door.yaml" in names
+    """Each experiment YAML in configs/ and configs/published/ (not the thresholds file, not the
+    published manifest) parses, validates and names methods that construct; the manifest lists
+    experiments that exist."""
+    from harness.report import publish
+    names = sorted(os.path.relpath(f, os.path.join(ROOT, "configs"))
+                   for f in glob.glob(os.path.join(ROOT, "configs", "*.yaml")) + glob.glob(os.path.join(ROOT, "configs", "published", "*.yaml"))
+                   if os.path.basename(f) not in ("ci-thresholds.yaml", "published.yaml"))
+    assert "fig4-pair.yaml" in names and "door.yaml" in names and "published/door-paper.yaml" in names
+    listed = publish.read_manifest()
+    assert listed and all(os.path.exists(p if isinstance(p, str) else p[0]) for p in listed), listed
     for name in names:
         exp = config.load(os.path.join(ROOT, "configs", name))
         assert exp.methods, name

@@ -115,3 +115,20 @@ def test_git_keeps_exactly_what_publish_keeps(published):
                                  capture_output=True, text=True).stdout.split())
     kept = {p for p in paths if p not in ignored}
     assert kept == {f"results/published/tiny/{n}" for n in publish.kept_files(folder)}
+
+
+COMMITTED = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(config.ROOT, "results", "published", "*", "cells")))
+
+
+@pytest.mark.parametrize("folder", COMMITTED, ids=[os.path.basename(f) for f in COMMITTED])
+def test_a_committed_published_folder_regenerates_its_tables_byte_for_byte(folder, tmp_path):
+    """What the repository ships: ``harness report`` on a copy of each committed experiment (no EXRs,
+    as a clone has it) rewrites its tables and ranking to the same bytes."""
+    copy = tmp_path / os.path.basename(folder)
+    shutil.copytree(folder, copy, ignore=shutil.ignore_patterns("*.exr"))
+    before = sums(copy)
+    subprocess.run([sys.executable, "-m", "harness", "report", str(copy)], cwd=config.ROOT, check=True,
+                   capture_output=True)
+    after = sums(copy)
+    for name in ("table.md", "table.csv", "ranking.md"):
+        assert after[name] == before[name], name
