@@ -222,7 +222,9 @@ def door_record_case(method: str, share: float, passes: int, factory: str | None
 
 
 def sampler_health(guide, fit, n: int = 100_000) -> list[str]:
-    """Finite directions and pdfs at the fit's query, and ∫pdf = 1 within 2 %."""
+    """Finite directions and pdfs at the fit's query, and ∫pdf = 1 within 2 % by the contract's MIS
+    estimate: a health check, not a precision one (that estimate misses scale errors of 5-30 % on
+    peaked guides; the contract's quadrature sees 0.3 %, :mod:`harness.checks.sensitivity`)."""
     import mitsuba as mi
 
     from harness.checks import contract
