@@ -83,10 +83,10 @@ def test_sampler_matches_pdf_after_a_short_fit(name, target):
 #: still at its uniform start: KL(q‖u) 0.015 nats) gets 18
 TRAINED_FIT = dict(target="two-lights", res=64, passes=6)
 #: floors, in nats and in the share of the target's KL(p‖u) = 4.3 nats the guide holds; measured on
-#: the AMD CPUs (docs/measurements.md), the lowest NIS: KL(q‖u) 0.82, captured 0.53
+#: the AVX-512 AMD CPU (docs/measurements.md), the lowest NIS: KL(q‖u) 0.82, captured 0.53; NIS trains
+#: in fp32 without chaos at this length (its code-path spread in the CI thresholds: 1.00)
 MIN_FROM_UNIFORM, MIN_CAPTURED = 0.4, 0.3
 TRAINED = [name for name in GUIDED if methods.create(name).needs_training]
-_TRAINED_KNOWN = {}
 
 
 @pytest.mark.parametrize("name", TRAINED)
