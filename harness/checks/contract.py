@@ -178,6 +178,15 @@ def query(fit: Fit, n: int) -> Query:
     return Query(p=p, n=up, wi=up, roughness=None)
 
 
+def pdf_at(guide, fit: Fit, d: np.ndarray) -> np.ndarray:
+    """The guide's pdf at the fit's query along (N, 3) directions (float64 in, float64 out; evaluated
+    in float32 chunks of 2^20, so a 2^20-cell quadrature is one kernel launch per chunk)."""
+    d = np.asarray(d, np.float64)
+    return np.concatenate([np.array(guide.pdf(query(fit, len(c)), mi.Vector3f(np.ascontiguousarray(c.T, np.float32)),
+                                              mi.Bool(True)), np.float64)
+                           for c in (d[k:k + (1 << 20)] for k in range(0, max(len(d), 1), 1 << 20))])
+
+
 def mixture_chi2(wo_guide, pdf_guide, wo_uniform, pdf_at_uniform, bins_u: int = 64, bins_v: int = 32):
     """χ² of a sampler against the pdf q it reports, without integrating q over bins.
 
@@ -305,7 +314,7 @@ def divergences(guide, fit: Fit, n: int = 400_000, seed: int = 11) -> dict:
     q = q[np.isfinite(q) & (q > 0)]
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    q_at = np.array(guide.pdf(query(fit, n), mi.Vector3f(np.ascontiguousarray(d.T, np.float32)), mi.Bool(True)), np.float64)
+    q_at = pdf_at(guide, fit, d)
     p = fit.target(d)
     p = p / p.mean()   # p / 4π is the target's density; E_u[p] = 1
     to_uniform = float(np.mean(p * np.log(p)))
@@ -351,10 +360,7 @@ def sampler_problems(guide, fit: Fit, sample_count: int = 1_000_000, significanc
         if not abs(integral - 1) < 0.01:
             problems.append(f"∫pdf = {integral:.4f}")
 
-    def pdf_np(d):   # float64 (N, 3) -> (N,), in chunks of 2^20 directions
-        return np.concatenate([np.array(pdf(mi.Vector3f(np.ascontiguousarray(d[k:k + (1 << 20)].T, np.float32))),
-                                        np.float64) for k in range(0, len(d), 1 << 20)])
-    quadrature, _ = pdf_quadrature(pdf_np, wo, given)
+    quadrature, _ = pdf_quadrature(lambda x: pdf_at(guide, fit, x), wo, given)
     if not abs(quadrature - 1) < QUADRATURE_TOLERANCE:
         problems.append(f"∫pdf by quadrature = {quadrature:.5f}")
     target = fit.target(d)

@@ -47,18 +47,17 @@ def draw(guide, fit, seed: int, n: int) -> dict:
     wo, given = np.array(wo, np.float64).T, np.array(given, np.float64)
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    values = np.array(guide.pdf(contract.query(fit, n), mi.Vector3f(np.ascontiguousarray(d.T, np.float32)),
-                                mi.Bool(True)), np.float64)
+    values = contract.pdf_at(guide, fit, d)
     return {"wo": wo, "given": given, "again": again, "d": d, "values": values}
 
 
-def fired(dr_: dict, kind: str, eps: float) -> dict:
-    """Which random checks fire on draw ``dr_`` with the perturbation applied (thresholds as the contract's)."""
+def fired(one: dict, kind: str, eps: float) -> dict:
+    """Which random checks fire on draw ``one`` with the perturbation applied (thresholds as the contract's)."""
     from harness.checks import contract
-    wo, d = dr_["wo"], dr_["d"]
-    given = dr_["given"] * factor(kind, wo, eps)
-    again = dr_["again"] * (1.0 if kind == "sample-only" else factor(kind, wo, eps))
-    values = dr_["values"] * (1.0 if kind == "sample-only" else factor(kind, d, eps))
+    wo, d = one["wo"], one["d"]
+    given = one["given"] * factor(kind, wo, eps)
+    again = one["again"] * (1.0 if kind == "sample-only" else factor(kind, wo, eps))
+    values = one["values"] * (1.0 if kind == "sample-only" else factor(kind, d, eps))
     _, _, p = contract.mixture_chi2(wo, given, d, values)
     mismatch = np.mean(~(np.abs(again - given) <= 1e-4 * given))
     return {"chi2": not p > contract.SIGNIFICANCE, "mis-integral": not abs(contract.pdf_integral(given, values) - 1) < 0.01,
@@ -66,17 +65,11 @@ def fired(dr_: dict, kind: str, eps: float) -> dict:
 
 
 def quadrature_fires(guide, fit, wo, given, kind: str, eps: float) -> bool:
-    import mitsuba as mi
-
     from harness.checks import contract
     if kind == "sample-only":   # the quadrature integrates pdf(), which this perturbation leaves alone
         eps = 0.0
-
-    def pdf_np(d):
-        out = [np.array(guide.pdf(contract.query(fit, len(c)), mi.Vector3f(np.ascontiguousarray(c.T, np.float32)),
-                                  mi.Bool(True)), np.float64) for c in np.array_split(d, max(1, len(d) >> 20))]
-        return np.concatenate(out) * factor(kind, d, eps)
-    integral, _ = contract.pdf_quadrature(pdf_np, wo, given * factor(kind, wo, eps))
+    integral, _ = contract.pdf_quadrature(lambda d: contract.pdf_at(guide, fit, d) * factor(kind, d, eps), wo,
+                                          given * factor(kind, wo, eps))
     return not abs(integral - 1) < contract.QUADRATURE_TOLERANCE
 
 
