@@ -2,7 +2,7 @@
 # results/published/<name>/ (resumable) and writes results/published/README.md and index.html.
 # One config per experiment; an existing config is listed where it already is the experiment.
 # {config: PATH, paper: TABLE}: the experiment also gets paper.md, beside that table of configs/paper/df-egsr2025.yaml.
-# Not here yet: the VAPG budget curve (configs/vapg-spp.yaml is run by `harness curve`, one folder per budget).
+# {curve: PATH, spp: [N, ...]}: a budget curve, the config run once per budget (as `harness curve` runs it).
 experiments:
   - door.yaml                          # door, equal spp, practical preset, every method, 5 seeds
   - {config: published/door-paper.yaml, paper: veach-door-equal-spp}      # door, equal spp, paper preset, every method, 5 seeds
@@ -12,3 +12,4 @@ experiments:
   - npm-lobes.yaml                     # DF supplement Table 5: NPM with 8, 16, 32 lobes
   - published/door-diffuse.yaml        # DF supplement Table 6: the all-diffuse door
   - fig4-pair.yaml                     # DF supplement Fig. 4: NIS against DF-L-NC, same encoding
+  - {curve: vapg-spp.yaml, spp: [64, 128, 256, 512, 1024, 2048, 4096]}   # does VAPG overtake PT with more samples?

@@ -305,9 +305,17 @@ def _dry_run(experiments, out) -> int:
 
 def _report(folder) -> int:
     import os
+    from harness.report import curve
     from harness.report.write import write_report
+    budgets = curve.budget_folders(folder)
+    if not os.path.isdir(os.path.join(folder, "cells")) and budgets:
+        for sub in budgets:   # a budget curve: each budget's tables, then the curve over them
+            write_report(sub)
+        paths = curve.write_curve(folder, budgets)
+        print(f"curve: {paths['md']} (.csv), plots: {', '.join(paths['plots'])}; tables of {len(budgets)} budgets")
+        return 0
     if not os.path.isdir(os.path.join(folder, "cells")):
-        raise UserError(f"{folder} is not an experiment folder (no cells/)")
+        raise UserError(f"{folder} is not an experiment folder (no cells/) nor a budget curve's (no spp-N/ or seconds-S/ with cells/)")
     paths = write_report(folder)
     print(f"tables: {paths['table_md']} (.csv, .tex), ranking: {paths['ranking']}, "
           f"plots: {os.path.join(folder, 'plots')}, page: {paths['html']}")

@@ -20,6 +20,7 @@ Every budget is validated (one config load each) before any rendering starts.
 """
 from __future__ import annotations
 
+import glob
 import math
 import os
 
@@ -31,6 +32,19 @@ from harness.files import write_atomic
 
 def budget_folder(kind: str, amount: float) -> str:
     return f"{kind}-{amount:g}"
+
+
+def budget_folders(root: str) -> list[str]:
+    """The budget folders of a curve's ``root`` (``spp-<N>`` or ``seconds-<S>`` with cells), smallest
+    budget first."""
+    found = []
+    for kind in ("spp", "seconds"):
+        for path in glob.glob(os.path.join(glob.escape(root), f"{kind}-*", "cells")):
+            try:
+                found.append((kind, float(os.path.basename(os.path.dirname(path))[len(kind) + 1:]), os.path.dirname(path)))
+            except ValueError:
+                continue
+    return [path for _, _, path in sorted(found)]
 
 
 def load_all(config_path: str, kind: str, budgets, overrides: dict) -> list:

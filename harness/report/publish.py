@@ -2,7 +2,9 @@
 ``results/published/<name>/``, with an index that says which of them still match the code.
 
 **What is published.** ``configs/published.yaml`` lists the configs, one experiment each (the folder is
-the config's ``name``). Publishing one runs its sweep into its folder (resumable: the store skips the
+the config's ``name``), or one budget curve each (``{curve: CONFIG, spp: [...]}``: the config run once
+per budget as ``harness curve`` runs it, into ``<name>-curve/spp-<N>/``, with ``curve.md``, ``curve.csv``
+and the curve plot over them; :data:`CURVE_KEPT` is what git keeps of it). Publishing one runs its sweep into its folder (resumable: the store skips the
 cells it has), moves the cell files no longer expected aside (``superseded/``) once every expected
 cell is stored, so the tables hold only current cells, writes the report, and records in
 ``publish.json`` the commit, machine (CPU model and instruction-set flags), variant and date of the
@@ -33,13 +35,14 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 from harness.errors import UserError
 from harness.experiment import config as config_mod
 from harness.experiment import plan, provenance, sweep
 from harness.experiment.store import read_cell
 from harness.files import TMP_PREFIX, write_atomic
-from harness.report import page
+from harness.report import curve, page
 from harness.report import paper as paper_mod
 from harness.report.write import write_report
 
@@ -50,61 +53,95 @@ RESULTS = os.path.join(config_mod.ROOT, "results", "published")
 KEPT = ("cells/*.json", "table.md", "table.csv", "table.tex", "ranking.md", "report.html", "report/*/*.png",
         "plots/*.png", "config.resolved.yaml", "runs.csv", "convergence.csv", "publish.json", "flip_cache.json",
         "paper.md")
+#: what git keeps of a published budget curve: its table, CSV, plot and publishing record, and of each
+#: budget's folder the cells and tables (no page: the curve is the view; ``harness report`` on the curve
+#: folder rewrites all of them)
+CURVE_KEPT = ("curve.md", "curve.csv", "plots/*.png", "publish.json") + tuple(
+    f"spp-*/{p}" for p in ("cells/*.json", "table.md", "table.csv", "table.tex", "ranking.md",
+                           "config.resolved.yaml", "runs.csv", "convergence.csv"))
 
 
-def read_manifest(path: str = MANIFEST) -> list:
-    """The published experiments: (config path, Experiment) per entry of the manifest, in its order,
-    every config validated (one error line for a bad one) and the names unique."""
+@dataclass(frozen=True)
+class Published:
+    """One entry of the manifest: the config it runs, the folder's name under ``results/published``,
+    its parts (sub-folder, Experiment): one part ``("", exp)`` for an experiment, one per budget
+    (``spp-<N>``) for a budget curve, the paper table it stands beside (or None), and whether it is a
+    curve (``curve.md``/``curve.csv``/``plots/<scene>_curve.png`` over the budgets' folders)."""
+    config: str
+    name: str
+    parts: tuple
+    paper: str | None = None
+    curve: bool = False
+
+    def folders(self, out: str) -> list[str]:
+        return [os.path.join(out, sub) if sub else out for sub, _ in self.parts]
+
+
+def read_manifest(path: str = MANIFEST) -> list[Published]:
+    """The published experiments in the manifest's order, every config validated (one error line for a
+    bad one), the names unique and the paper tables named existing."""
     folder = os.path.dirname(os.path.abspath(path))
+    tables_ = None
     out = []
-    for entry, _ in _entries(path):
+    for entry, paper, budgets in _entries(path):
         cfg = os.path.join(folder, entry)
-        out.append((cfg, config_mod.load(cfg)))
-    names = [exp.name for _, exp in out]
+        if budgets is None:
+            exp = config_mod.load(cfg)
+            item = Published(cfg, exp.name, (("", exp),), paper)
+        else:
+            runs = curve.load_all(cfg, "spp", budgets, {})
+            item = Published(cfg, runs[0][1].name + "-curve",
+                             tuple((curve.budget_folder("spp", b), exp) for b, exp in runs), curve=True)
+        if paper is not None:
+            tables_ = tables_ if tables_ is not None else paper_mod.load()["tables"]
+            if paper not in tables_:
+                raise UserError(f"{path}: '{entry}': paper table '{paper}' is not in {paper_mod.PAPER} "
+                                f"(it has: {', '.join(tables_)})")
+        out.append(item)
+    names = [p.name for p in out]
     if len(set(names)) != len(names):
         raise UserError(f"{path}: experiment names must be unique, got {names}")
     return out
 
 
 def _entries(path: str) -> list[tuple]:
-    """(config path, the paper table it stands beside or None) per manifest entry: an entry is a config
-    path, or ``{config: PATH, paper: TABLE}`` (a table of ``configs/paper/df-egsr2025.yaml``)."""
+    """(config path, paper table or None, spp budgets of a curve or None) per manifest entry: an entry
+    is a config path, ``{config: PATH, paper: TABLE}`` (a table of ``configs/paper/df-egsr2025.yaml``)
+    or ``{curve: PATH, spp: [N, ...]}`` (the config run once per spp budget, as ``harness curve`` does;
+    only spp budgets: an equal-time curve needs hours of an idle machine per budget)."""
     raw = config_mod.read_yaml(path)
     entries = raw.get("experiments")
     out = []
     for e in entries if isinstance(entries, list) else [None]:
         if isinstance(e, str):
-            out.append((e, None))
+            out.append((e, None, None))
         elif isinstance(e, dict) and isinstance(e.get("config"), str) and set(e) <= {"config", "paper"}:
-            out.append((e["config"], e.get("paper")))
+            out.append((e["config"], e.get("paper"), None))
+        elif (isinstance(e, dict) and isinstance(e.get("curve"), str) and set(e) == {"curve", "spp"}
+              and isinstance(e["spp"], list) and e["spp"]
+              and all(isinstance(b, int) and not isinstance(b, bool) and b > 0 for b in e["spp"])):
+            out.append((e["curve"], None, e["spp"]))
         else:
-            raise UserError(f"{path}: 'experiments' must be a list of config paths or "
-                            "{config: PATH, paper: TABLE} entries")
+            raise UserError(f"{path}: 'experiments' must be a list of config paths, "
+                            "{config: PATH, paper: TABLE} or {curve: PATH, spp: [N, ...]} entries "
+                            f"(positive integer budgets), got {e!r}")
     return out
 
 
 def counterparts(manifest: str = MANIFEST) -> dict:
-    """experiment name -> the paper table it stands beside (only entries that name one), checked
-    against the paper file's tables."""
-    tables_ = paper_mod.load()["tables"]
-    folder = os.path.dirname(os.path.abspath(manifest))
-    out = {}
-    for entry, table in _entries(manifest):
-        if table is not None:
-            if table not in tables_:
-                raise UserError(f"{manifest}: '{entry}': paper table '{table}' is not in {paper_mod.PAPER} "
-                                f"(it has: {', '.join(tables_)})")
-            out[config_mod.load(os.path.join(folder, entry)).name] = table
-    return out
+    """experiment name -> the paper table it stands beside (only entries that name one)."""
+    return {p.name: p.paper for p in read_manifest(manifest) if p.paper is not None}
 
 
-def kept_files(folder: str) -> list[str]:
-    """The files of ``folder`` that git keeps (:data:`KEPT`), relative, sorted."""
+def kept_files(folder: str, curve_folder: bool = False) -> list[str]:
+    """The files of ``folder`` that git keeps (:data:`KEPT`, :data:`CURVE_KEPT` for a curve's folder),
+    relative, sorted."""
+    kept = CURVE_KEPT if curve_folder else KEPT
     out = []
     for where, _, files in os.walk(folder):
         for name in files:
             rel = os.path.relpath(os.path.join(where, name), folder)
-            if not name.startswith(TMP_PREFIX) and any(fnmatch.fnmatch(rel, p) for p in KEPT):
+            if not name.startswith(TMP_PREFIX) and any(fnmatch.fnmatch(rel, p) for p in kept):
                 out.append(rel)
     return sorted(out)
 
@@ -169,22 +206,45 @@ def experiment_state(exp, out: str) -> dict:
     todo = sweep.cells_to_run(out, cells) if os.path.isdir(os.path.join(out, "cells")) else cells
     rows = stored_rows(out)
     stale = {k: why_stale(exp, r, expected) for k, r in rows.items() if k not in keys}
-    if not rows:
-        state = "not run"
-    elif stale:
-        state = "stale (" + "; ".join(sorted(set(stale.values()))) + ")"
-    elif todo:
-        state = "incomplete"
-    else:
-        state = "current"
     current = [r for k, r in rows.items() if k in keys]
 
     def values(col):
         return sorted({str(r[col]) for r in current if r.get(col) is not None})
-    return {"name": exp.name, "expected": len(cells), "done": len(cells) - len(todo), "stale": stale,
-            "state": state, "commits": values("commit"), "dirty": any(r.get("dirty") is True for r in current),
-            "dates": sorted({str(r["date"])[:10] for r in current if r.get("date")}),
-            "devices": values("device"), "variants": values("variant")}
+    return _with_state({"name": exp.name, "expected": len(cells), "done": len(cells) - len(todo),
+                        "stale": stale, "stored": bool(rows), "commits": values("commit"),
+                        "dirty": any(r.get("dirty") is True for r in current),
+                        "dates": sorted({str(r["date"])[:10] for r in current if r.get("date")}),
+                        "devices": values("device"), "variants": values("variant")})
+
+
+def _with_state(s: dict) -> dict:
+    """``s`` with its state word: not run (nothing stored), stale (why), incomplete, current."""
+    if not s["stored"]:
+        state = "not run"
+    elif s["stale"]:
+        state = "stale (" + "; ".join(sorted(set(s["stale"].values()))) + ")"
+    elif s["done"] < s["expected"]:
+        state = "incomplete"
+    else:
+        state = "current"
+    return {**s, "state": state}
+
+
+def published_state(item: Published, out: str) -> dict:
+    """:func:`experiment_state` of an entry's folder ``out``; a curve's summed over its budgets' folders
+    (a stale budget folder makes the curve stale, with its reason)."""
+    states = [experiment_state(exp, folder) for (_, exp), folder in zip(item.parts, item.folders(out))]
+    if len(states) == 1:
+        return states[0]
+
+    def union(col):
+        return sorted(set().union(*(s[col] for s in states)))
+    return _with_state({"name": item.name, "expected": sum(s["expected"] for s in states),
+                        "done": sum(s["done"] for s in states),
+                        "stale": {k: v for s in states for k, v in s["stale"].items()},
+                        "stored": any(s["stored"] for s in states), "commits": union("commits"),
+                        "dirty": any(s["dirty"] for s in states), "dates": union("dates"),
+                        "devices": union("devices"), "variants": union("variants")})
 
 
 def supersede(out: str, stale: dict) -> int:
@@ -224,38 +284,44 @@ def publish(manifest: str = MANIFEST, results: str = RESULTS, only=None, dry_run
     Returns the exit status (1 where cells failed; the others are published)."""
     entries = read_manifest(manifest)
     if only:
-        unknown = sorted(set(only) - {exp.name for _, exp in entries})
+        unknown = sorted(set(only) - {p.name for p in entries})
         if unknown:
             raise UserError(f"--only: not a published experiment: {', '.join(unknown)}; published: "
-                            f"{', '.join(exp.name for _, exp in entries)}")
-        entries = [(p, exp) for p, exp in entries if exp.name in only]
+                            f"{', '.join(p.name for p in entries)}")
+        entries = [p for p in entries if p.name in only]
     if dry_run:
         earlier: dict = {}   # a reference an earlier experiment renders is counted once
-        plans = [plan.plan_experiment(exp, os.path.join(results, exp.name), earlier) for _, exp in entries]
-        for (_, exp), p in zip(entries, plans):
-            print(plan.format_plan(p))
-            print(f"{exp.name}: {experiment_state(exp, os.path.join(results, exp.name))['state']}")
+        plans = []
+        for item in entries:
+            out = os.path.join(results, item.name)
+            for (_, exp), folder in zip(item.parts, item.folders(out)):
+                plans.append(plan.plan_experiment(exp, folder, earlier))
+                print(plan.format_plan(plans[-1]))
+            print(f"{item.name}: {published_state(item, out)['state']}")
         if len(plans) > 1:
             print(plan.format_total(plans))
         return 0
     status = 0
-    paper_tables = counterparts(manifest)
-    for cfg_path, exp in entries:
-        out = os.path.join(results, exp.name)
-        try:
-            sweep.run_experiment(exp, out, quiet=quiet)
-        except sweep.CellsFailed as exc:   # the others are stored: their tables, and status 1
-            print(f"error: {exp.name}: {exc}", file=sys.stderr)
-            status = 1
-        state = experiment_state(exp, out)
-        if state["done"] == state["expected"] and supersede(out, state["stale"]):
-            state = experiment_state(exp, out)
-        write_report(out)
-        if exp.name in paper_tables:
-            paper_mod.write(out, paper_tables[exp.name])
-        record_publishing(out, cfg_path, state)
-        size = sum(os.path.getsize(os.path.join(out, f)) for f in kept_files(out))
-        print(f"{exp.name}: {state['state']}, {state['done']}/{state['expected']} cells, "
+    for item in entries:
+        out = os.path.join(results, item.name)
+        for (_, exp), folder in zip(item.parts, item.folders(out)):
+            try:
+                sweep.run_experiment(exp, folder, quiet=quiet)
+            except sweep.CellsFailed as exc:   # the others are stored: their tables, and status 1
+                print(f"error: {item.name}: {exc}", file=sys.stderr)
+                status = 1
+            state = experiment_state(exp, folder)
+            if state["done"] == state["expected"]:
+                supersede(folder, state["stale"])
+            write_report(folder)
+        if item.curve:
+            curve.write_curve(out, item.folders(out))
+        if item.paper is not None:
+            paper_mod.write(out, item.paper)
+        state = published_state(item, out)
+        record_publishing(out, item.config, state)
+        size = sum(os.path.getsize(os.path.join(out, f)) for f in kept_files(out, item.curve))
+        print(f"{item.name}: {state['state']}, {state['done']}/{state['expected']} cells, "
               f"{size / 2 ** 20:.1f} MiB kept in git -> {out}")
     write_index(manifest, results)
     return status
@@ -272,7 +338,7 @@ def _describe(cfg_path: str) -> str:
             if not text or text.startswith("python -m") or text.startswith("make "):
                 break
             lines.append(text)
-    return " ".join(lines)
+    return " ".join(lines).rstrip(":")
 
 
 def _machine(state: dict, out: str) -> str:
@@ -286,21 +352,22 @@ def _machine(state: dict, out: str) -> str:
 
 
 def index_rows(manifest: str = MANIFEST, results: str = RESULTS) -> list[dict]:
-    """One row per published experiment (the index's columns)."""
+    """One row per published experiment (the index's columns); ``link``: its page (``report.html``, a
+    curve's ``curve.md``) where written."""
     rows = []
-    paper_tables = counterparts(manifest)
-    for cfg_path, exp in read_manifest(manifest):
-        out = os.path.join(results, exp.name)
-        s = experiment_state(exp, out)
+    for item in read_manifest(manifest):
+        out = os.path.join(results, item.name)
+        s = published_state(item, out)
         commit = " + ".join(c[:7] for c in s["commits"]) + (" (dirty)" if s["dirty"] else "")
         dates = s["dates"][0] + (f" .. {s['dates'][-1]}" if len(s["dates"]) > 1 else "") if s["dates"] else ""
-        rows.append({"experiment": exp.name, "what": _describe(cfg_path),
-                     "config": os.path.relpath(cfg_path, os.path.dirname(os.path.abspath(manifest))),
+        page_name = "curve.md" if item.curve else "report.html"
+        rows.append({"experiment": item.name, "what": _describe(item.config),
+                     "config": os.path.relpath(item.config, os.path.dirname(os.path.abspath(manifest))),
                      "state": s["state"], "cells": f"{s['done']}/{s['expected']}", "commit": commit or "-",
                      "date": dates or "-", "machine": _machine(s, out) if s["devices"] else "-",
                      "variant": " + ".join(s["variants"]) or "-",
-                     "page": os.path.isfile(os.path.join(out, "report.html")),
-                     "paper": paper_tables.get(exp.name, "-"),
+                     "link": f"{item.name}/{page_name}" if os.path.isfile(os.path.join(out, page_name)) else None,
+                     "paper": item.paper or "-",
                      "paper_page": os.path.isfile(os.path.join(out, paper_mod.FILE))})
     return rows
 
@@ -315,6 +382,10 @@ tables from the cells, byte for byte, and keeps the page.
 
 Regenerate (resumable: stored cells are skipped; hours on 2 cores): `make publish` or
 `python -m harness publish [--only NAME ...] [--dry-run]`; the list is `configs/published.yaml`.
+
+A *curve* (`<name>-curve/`) is one config run once per spp budget, each budget its own folder
+(`spp-<N>/`: cells and tables) and `curve.md` with `plots/<scene>_curve.png` over them (relMSE against
+the budget, and from which budget each method beats PT); `python -m harness report FOLDER` rewrites it.
 
 *paper*: the DF paper's table the experiment stands beside (`paper.md` in its folder: the paper's
 relMSE, ratio to PT and rank next to ours, and which of its findings hold here;
@@ -338,7 +409,7 @@ def write_index(manifest: str = MANIFEST, results: str = RESULTS) -> tuple[str, 
     rows = index_rows(manifest, results)
     md = [README_HEAD, "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
-        name = f"[{r['experiment']}]({r['experiment']}/report.html)" if r["page"] else r["experiment"]
+        name = f"[{r['experiment']}]({r['link']})" if r["link"] else r["experiment"]
         shown = {"experiment": name, "paper": f"[{r['paper']}]({r['experiment']}/{paper_mod.FILE})"
                  if r["paper_page"] else r["paper"]}
         md.append("| " + " | ".join(_cell(shown.get(c, r[c])) for c in COLUMNS) + " |")
@@ -349,8 +420,7 @@ def write_index(manifest: str = MANIFEST, results: str = RESULTS) -> tuple[str, 
     head = "".join(f"<th>{c}</th>" for c in COLUMNS)
     body = []
     for r in rows:
-        name = (f"<a href='{esc(r['experiment'])}/report.html'>{esc(r['experiment'])}</a>" if r["page"]
-                else esc(r["experiment"]))
+        name = f"<a href='{esc(r['link'])}'>{esc(r['experiment'])}</a>" if r["link"] else esc(r["experiment"])
         body.append("<tr>" + "".join(f"<td>{name if c == 'experiment' else esc(str(r[c]))}</td>" for c in COLUMNS)
                     + "</tr>")
     index = os.path.join(results, "index.html")

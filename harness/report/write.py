@@ -2,8 +2,9 @@
 (:mod:`harness.report.page`), both from the cells in its store.
 
 The page is drawn from the folder's EXR images; a published folder (:mod:`harness.report.publish`)
-keeps its page and PNGs but not the EXRs, so where no EXR is stored and a page is, the page stays
-as it was and only the tables are rewritten (from the cells, so they come out the same)."""
+keeps its page and PNGs but not the EXRs, so where no EXR is stored the page stays as it was (or,
+where none was kept, as a published curve's budget folders, none is written) and only the tables are
+rewritten (from the cells, so they come out the same)."""
 from __future__ import annotations
 
 import glob
@@ -16,7 +17,7 @@ from harness.report import page, tables
 
 def write_report(folder: str) -> dict:
     """Write table.md/.csv/.tex, ranking.md, plots/*.png and report.html into ``folder``; returns their
-    paths. Runs stored before FLIP was measured get it first (:func:`page.backfill_flip`)."""
+    paths (``html``: None where no EXR and no page is there to keep). Runs stored before FLIP was measured get it first (:func:`page.backfill_flip`)."""
     runs, conv = collect_tables(folder)
     if runs.empty:
         raise UserError(f"no finished runs in {folder}")
@@ -26,8 +27,8 @@ def write_report(folder: str) -> dict:
         ["_s", "_m", "seed"]).drop(columns=["_s", "_m"])
     paths, summary, floors = tables.write_tables(folder, runs, conv, scenes, methods)
     kept = os.path.join(folder, "report.html")
-    if os.path.isfile(kept) and not glob.glob(os.path.join(glob.escape(folder), "images", "*.exr")):
-        paths["html"] = kept
+    if not glob.glob(os.path.join(glob.escape(folder), "images", "*.exr")):
+        paths["html"] = kept if os.path.isfile(kept) else None
     else:
         paths["html"] = page.write_page(folder, runs, summary, scenes, methods, floors)
     return paths

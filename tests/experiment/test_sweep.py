@@ -42,7 +42,7 @@ def test_every_shipped_config_loads():
                    if os.path.basename(f) not in ("ci-thresholds.yaml", "published.yaml"))
     assert "fig4-pair.yaml" in names and "door.yaml" in names and "published/door-paper.yaml" in names
     listed = publish.read_manifest()
-    assert listed and all(os.path.exists(p if isinstance(p, str) else p[0]) for p in listed), listed
+    assert listed and all(os.path.exists(p.config) for p in listed), listed
     for name in names:
         exp = config.load(os.path.join(ROOT, "configs", name))
         assert exp.methods, name

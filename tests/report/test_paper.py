@@ -76,5 +76,5 @@ def test_a_manifest_naming_a_missing_paper_table_is_one_clear_error(tmp_path):
     with pytest.raises(UserError, match="paper table 'no-such-table' is not in"):
         publish.counterparts(str(tmp_path / "published.yaml"))
     (tmp_path / "published.yaml").write_text("experiments:\n  - {config: x.yaml, paper: t, extra: 1}\n")
-    with pytest.raises(UserError, match="'experiments' must be a list of config paths or"):
+    with pytest.raises(UserError, match="'experiments' must be a list of config paths"):
         publish.read_manifest(str(tmp_path / "published.yaml"))

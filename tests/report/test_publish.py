@@ -1,6 +1,6 @@
-"""``harness publish``: a published folder regenerates its tables byte for byte without its EXRs, the
-index marks an experiment stale when a method's default changes, a dry run writes nothing, and git
-keeps exactly what publish keeps."""
+"""``harness publish``: a published folder (an experiment's, a budget curve's) regenerates its tables
+byte for byte without its EXRs, the index marks an experiment stale when a method's default changes, a
+dry run writes nothing, and git keeps exactly what publish keeps."""
 from __future__ import annotations
 
 import glob
@@ -104,6 +104,72 @@ def test_publish_dry_run_writes_nothing(tmp_path, capsys):
     assert "tiny: 2 cells, 0 done, 2 to run" in out and "tiny: not run" in out
 
 
+@pytest.fixture(scope="module")
+def published_curve(tmp_path_factory):
+    """(manifest, results folder) of the tiny experiment published as a two-budget curve."""
+    tmp = tmp_path_factory.mktemp("publish-curve")
+    (tmp / "tiny.yaml").write_text(TINY)
+    (tmp / "published.yaml").write_text("experiments:\n  - {curve: tiny.yaml, spp: [8, 4]}\n")
+    assert publish.publish(str(tmp / "published.yaml"), str(tmp / "results"), quiet=True) == 0
+    return str(tmp / "published.yaml"), str(tmp / "results")
+
+
+def test_a_published_curve_is_its_budgets_and_regenerates_byte_for_byte(published_curve, tmp_path, monkeypatch):
+    path, results = published_curve
+    row = publish.index_rows(path, results)[0]
+    assert (row["experiment"], row["state"], row["cells"]) == ("tiny-curve", "current", "4/4")
+    assert row["link"] == "tiny-curve/curve.md"
+    folder = os.path.join(results, "tiny-curve")
+    md = open(os.path.join(folder, "curve.md")).read()
+    assert "| 4 |" in md and "| 8 |" in md and "- ppg: " in md
+    assert json_of(os.path.join(folder, "publish.json"))["cells"] == {"expected": 4, "done": 4}
+    copy = tmp_path / "results"
+    shutil.copytree(results, copy, ignore=shutil.ignore_patterns("*.exr", "report.html", "report"))
+    before = sums(copy)
+    subprocess.run([sys.executable, "-m", "harness", "report", str(copy / "tiny-curve")], cwd=config.ROOT,
+                   check=True, capture_output=True)
+    after = sums(copy)
+    for name in ("curve.md", "curve.csv", "spp-4/table.md", "spp-8/table.md", "spp-8/ranking.md"):
+        assert after[f"tiny-curve/{name}"] == before[f"tiny-curve/{name}"], name
+    assert not (copy / "tiny-curve" / "spp-4" / "report.html").exists()   # no page drawn without EXRs
+    # a changed default makes the curve stale, through every budget's cells
+    import methods
+    from methods.ppg import PPG
+    monkeypatch.setitem(methods.REGISTRY, "ppg", methods.Entry("methods.ppg:PPG", {"rho": PPG.Config.rho * 2}))
+    row = publish.index_rows(path, results)[0]
+    assert row["state"].startswith("stale (ppg's defaults changed (rho: 0.01 -> 0.02))") and row["cells"] == "2/4"
+
+
+def json_of(path):
+    import json
+    with open(path) as fh:
+        return json.load(fh)
+
+
+@pytest.mark.parametrize("entry", ["{curve: tiny.yaml, spp: [4, 4]}", "{curve: tiny.yaml, spp: [0, 4]}",
+                                   "{curve: tiny.yaml, seconds: [1, 2]}", "{curve: tiny.yaml}"])
+def test_a_bad_curve_entry_is_one_clear_error(entry, tmp_path):
+    from harness.errors import UserError
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    (tmp_path / "published.yaml").write_text(f"experiments:\n  - {entry}\n")
+    with pytest.raises(UserError, match="at least two different budgets|'experiments' must be a list"):
+        publish.read_manifest(str(tmp_path / "published.yaml"))
+
+
+def test_git_keeps_exactly_what_publish_keeps_of_a_curve(published_curve):
+    _, results = published_curve
+    folder = os.path.join(results, "tiny-curve")
+    names = sorted(os.path.relpath(os.path.join(w, f), folder) for w, _, fs in os.walk(folder) for f in fs)
+    assert any(n.endswith(".exr") for n in names) and "spp-4/report.html" in names
+    paths = [f"results/published/tiny-curve/{n}" for n in names]
+    ignored = set(subprocess.run(["git", "check-ignore", "--no-index", *paths], cwd=config.ROOT,
+                                 capture_output=True, text=True).stdout.split())
+    kept = {p for p in paths if p not in ignored}
+    assert kept == {f"results/published/tiny-curve/{n}" for n in publish.kept_files(folder, curve_folder=True)}
+    assert "results/published/tiny-curve/plots/cornell-box_curve.png" in kept
+    assert "results/published/tiny-curve/spp-4/cells" not in kept and any("spp-4/cells/" in p for p in kept)
+
+
 def test_git_keeps_exactly_what_publish_keeps(published):
     """.gitignore and :data:`publish.KEPT` name the same files of a published folder."""
     _, results = published
@@ -118,6 +184,7 @@ def test_git_keeps_exactly_what_publish_keeps(published):
 
 
 COMMITTED = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(config.ROOT, "results", "published", "*", "cells")))
+CURVES = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(config.ROOT, "results", "published", "*-curve", "curve.md")))
 
 
 @pytest.mark.parametrize("folder", COMMITTED, ids=[os.path.basename(f) for f in COMMITTED])
@@ -131,4 +198,20 @@ def test_a_committed_published_folder_regenerates_its_tables_byte_for_byte(folde
                    capture_output=True)
     after = sums(copy)
     for name in ("table.md", "table.csv", "ranking.md"):
+        assert after[name] == before[name], name
+
+
+@pytest.mark.parametrize("folder", CURVES, ids=[os.path.basename(f) for f in CURVES])
+def test_a_committed_published_curve_regenerates_byte_for_byte(folder, tmp_path):
+    """A committed budget curve (no EXRs, no budget pages, as a clone has it): ``harness report`` on it
+    rewrites the curve and every budget's tables to the same bytes."""
+    copy = tmp_path / os.path.basename(folder)
+    shutil.copytree(folder, copy, ignore=shutil.ignore_patterns("*.exr", "report.html", "report"))
+    before = sums(copy)
+    subprocess.run([sys.executable, "-m", "harness", "report", str(copy)], cwd=config.ROOT, check=True,
+                   capture_output=True)
+    after = sums(copy)
+    names = [n for n in before if n in ("curve.md", "curve.csv") or n.endswith(("/table.md", "/ranking.md"))]
+    assert len(names) > 2
+    for name in names:
         assert after[name] == before[name], name
