@@ -132,7 +132,7 @@ def test_time_budget_plan_ends_on_the_budget(train, render):
 
 def test_time_budget_never_extrapolates_past_twice_the_largest_pass():
     """A neural guide's training pass costs its fixed part until a pass holds enough records for
-    optimizer steps, then grows steeply: the costs of one DF-L-NC cell of ``make reproduce`` (10 s,
+    optimizer steps, then grows steeply: the costs of one DF-L-NC cell at 10 s (the former ``make reproduce`` budget,
     30 % training) were 0.79 s at 1 spp, 0.81 s at 2 and 5.79 s at 16. A line through the first two
     predicted ~1.1 s for 16 spp, which took the training share to 75 %. The sizes now ramp 1, 2, 4, ...
     so each prediction is at most one doubling past what was measured."""
