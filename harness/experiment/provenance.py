@@ -13,7 +13,7 @@ def provenance() -> dict:
     import drjit as dr
     info = {"variant": backend.variant(), "mitsuba": mi.__version__, "drjit": dr.__version__,
             "python": platform.python_version(), "machine": platform.machine(),
-            "cpu_count": os.cpu_count(), "device": f"cpu: {cpu_model()} x{os.cpu_count()}"}
+            "cpu_count": os.cpu_count(), "device": cpu_device()}
     if backend.variant().startswith("llvm"):
         info["libllvm"] = os.environ.get("DRJIT_LIBLLVM_PATH")
     else:
@@ -22,6 +22,26 @@ def provenance() -> dict:
     info["grid_kernels"] = native.status()   # the C training kernels of grid methods, or why they are off
     info["git"] = git_revision()
     return info
+
+
+def cpu_device() -> str:
+    """The CPU as a cell's ``device`` names it: model, core count and :func:`isa_level`. Two VMs can
+    report one model name and differ in their vector instructions (an AMD EPYC with AVX2 only, another
+    with AVX-512): their equal-time costs differ, so a table that joins cells must be able to tell them
+    apart from the cells alone."""
+    level = isa_level()
+    return f"cpu: {cpu_model()} x{os.cpu_count()}" + (f" ({level})" if level else "")
+
+
+def isa_level(flags=None) -> str:
+    """The widest vector instruction set among ``flags`` (default: this CPU's :func:`cpu_flags`), short:
+    'avx512+amx', 'avx512+bf16', 'avx512', 'avx2', 'avx', 'sse4_2', or '' where none is read. It sets
+    Dr.Jit's LLVM vector width and PyTorch's GEMM paths (AMX and AVX512-BF16 make bf16 products fast)."""
+    have = set(cpu_flags() if flags is None else flags)
+    if "avx512f" in have:
+        extra = "amx" if "amx_tile" in have else "bf16" if "avx512_bf16" in have else ""
+        return "avx512" + (f"+{extra}" if extra else "")
+    return next((f for f in ("avx2", "avx", "sse4_2") if f in have), "")
 
 
 def cpu_model() -> str:

@@ -342,13 +342,19 @@ def _describe(cfg_path: str) -> str:
 
 
 def _machine(state: dict, out: str) -> str:
+    """The index's machine column: the stored cells' devices; ``publish.json``'s CPU flags beside them
+    only where every cell ran on the one device that published (the flags are the publisher's, and two
+    VMs of one model name can differ in them)."""
     devices = " + ".join(state["devices"]) or "?"
     try:
         with open(os.path.join(out, "publish.json")) as fh:
-            flags = json.load(fh).get("cpu_flags") or []
+            info = json.load(fh)
     except (OSError, ValueError):
-        flags = []
-    return devices + (f" ({', '.join(flags)})" if flags else "")
+        info = {}
+    flags = info.get("cpu_flags") or []
+    if not flags or state["devices"] != [info.get("device")]:
+        return devices
+    return devices + f" ({', '.join(flags)})"
 
 
 def index_rows(manifest: str = MANIFEST, results: str = RESULTS) -> list[dict]:

@@ -291,5 +291,6 @@ class MissingDependencyGuide(NoopTrainingGuide):
         import importlib
         import os
         super().__init__(config, **overrides)
-        if self.config.missing == "always" or not os.path.isdir(os.path.join(os.getcwd(), ".git")):
+        # .git: a folder in a clone, a file in a git worktree; absent from Ray's copy
+        if self.config.missing == "always" or not os.path.exists(os.path.join(os.getcwd(), ".git")):
             importlib.import_module("a_package_no_node_has")

@@ -83,6 +83,37 @@ def test_the_index_marks_an_experiment_stale_when_a_methods_default_changes(publ
     assert "stale (ppg&#x27;s defaults changed" in open(index).read()
 
 
+def test_the_machine_column_gives_the_publishers_flags_only_to_its_own_cells(published, tmp_path):
+    """The flags in publish.json are the publishing machine's: beside cells that ran there they name
+    it; where a cell ran on another device (one model name, other instructions) the column names the
+    cells' devices alone, never the publisher's flags as theirs."""
+    import json
+    path, results = published
+    results = shutil.copytree(results, tmp_path / "results")
+    folder = results / "tiny"
+    info = json_of(folder / "publish.json")
+    row = publish.index_rows(path, results)[0]
+    assert row["machine"] == f"{info['device']} ({', '.join(info['cpu_flags'])})"   # one device, the publisher
+    cell = sorted(glob.glob(str(folder / "cells" / "*.json")))[0]
+    with open(cell) as fh:
+        data = json.load(fh)
+    data["row"]["device"] = "cpu: Other CPU x2 (avx2)"
+    with open(cell, "w") as fh:
+        json.dump(data, fh)
+    row = publish.index_rows(path, results)[0]
+    assert row["machine"] == " + ".join(sorted([info["device"], "cpu: Other CPU x2 (avx2)"])), row["machine"]
+
+
+def test_a_cells_device_names_its_instruction_set():
+    from harness.experiment import provenance
+    assert provenance.isa_level(["sse4_2", "avx", "avx2", "fma"]) == "avx2"
+    assert provenance.isa_level(["avx2", "avx512f", "avx512_bf16"]) == "avx512+bf16"
+    assert provenance.isa_level(["avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16"]) == "avx512+amx"
+    assert provenance.isa_level(["avx2", "avx512f"]) == "avx512" and provenance.isa_level([]) == ""
+    assert provenance.cpu_device().endswith(f"x{os.cpu_count()}" + (f" ({provenance.isa_level()})"
+                                                                    if provenance.isa_level() else ""))
+
+
 def test_the_index_says_config_changed(published, tmp_path):
     path, results = published
     (tmp_path / "tiny.yaml").write_text(TINY.replace("runs: 1", "runs: 2").replace("{spp: 16}", "{spp: 32}"))
@@ -215,3 +246,22 @@ def test_a_committed_published_curve_regenerates_byte_for_byte(folder, tmp_path)
     assert len(names) > 2
     for name in names:
         assert after[name] == before[name], name
+
+
+def test_the_readmes_headline_is_drawn_from_committed_results():
+    """Every published folder or file the README names is in the repository, and the commit the README
+    names beside each published experiment is the one its cells ran on."""
+    import json
+    import re
+    with open(os.path.join(config.ROOT, "README.md")) as fh:
+        text = fh.read()
+    paths = set(re.findall(r"\]\((results/published/[^)#]+)\)", text))
+    assert paths, "the README links no published result"
+    for path in paths:
+        assert os.path.exists(os.path.join(config.ROOT, path)), path
+    for name, commit in re.findall(r"\]\(results/published/([\w-]+)/table\.md\),? commit ([0-9a-f]{7})", text):
+        commits = set()
+        for cell in glob.glob(os.path.join(config.ROOT, "results", "published", name, "cells", "*.json")):
+            with open(cell) as fh:
+                commits.add(json.load(fh)["row"]["commit"][:7])
+        assert commits == {commit}, (name, commits)
