@@ -309,8 +309,8 @@ def _report(folder) -> int:
     from harness.report.write import write_report
     budgets = curve.budget_folders(folder)
     if not os.path.isdir(os.path.join(folder, "cells")) and budgets:
-        for sub in budgets:   # a budget curve: each budget's tables, then the curve over them
-            write_report(sub)
+        for sub in budgets:   # a budget curve: each budget's tables (no page where none was kept), then the curve
+            write_report(sub, new_page=False)
         paths = curve.write_curve(folder, budgets)
         print(f"curve: {paths['md']} (.csv), plots: {', '.join(paths['plots'])}; tables of {len(budgets)} budgets")
         return 0

@@ -2,9 +2,9 @@
 (:mod:`harness.report.page`), both from the cells in its store.
 
 The page is drawn from the folder's EXR images; a published folder (:mod:`harness.report.publish`)
-keeps its page and PNGs but not the EXRs, so where no EXR is stored the page stays as it was (or,
-where none was kept, as a published curve's budget folders, none is written) and only the tables are
-rewritten (from the cells, so they come out the same)."""
+keeps its page and PNGs but not the EXRs, so where no EXR is stored and a page is, the page stays
+as it was and only the tables are rewritten (from the cells, so they come out the same). A published
+curve keeps no page in its budget folders: rewriting those draws none (``new_page=False``)."""
 from __future__ import annotations
 
 import glob
@@ -15,9 +15,9 @@ from harness.experiment.store import collect_tables
 from harness.report import page, tables
 
 
-def write_report(folder: str) -> dict:
+def write_report(folder: str, new_page: bool = True) -> dict:
     """Write table.md/.csv/.tex, ranking.md, plots/*.png and report.html into ``folder``; returns their
-    paths (``html``: None where no EXR and no page is there to keep). Runs stored before FLIP was measured get it first (:func:`page.backfill_flip`)."""
+    paths (``html``: None where ``new_page`` is False and neither an EXR nor a page is there). Runs stored before FLIP was measured get it first (:func:`page.backfill_flip`)."""
     runs, conv = collect_tables(folder)
     if runs.empty:
         raise UserError(f"no finished runs in {folder}")
@@ -27,8 +27,11 @@ def write_report(folder: str) -> dict:
         ["_s", "_m", "seed"]).drop(columns=["_s", "_m"])
     paths, summary, floors = tables.write_tables(folder, runs, conv, scenes, methods)
     kept = os.path.join(folder, "report.html")
-    if not glob.glob(os.path.join(glob.escape(folder), "images", "*.exr")):
-        paths["html"] = kept if os.path.isfile(kept) else None
+    has_images = bool(glob.glob(os.path.join(glob.escape(folder), "images", "*.exr")))
+    if not has_images and os.path.isfile(kept):
+        paths["html"] = kept
+    elif not has_images and not new_page:
+        paths["html"] = None
     else:
         paths["html"] = page.write_page(folder, runs, summary, scenes, methods, floors)
     return paths
