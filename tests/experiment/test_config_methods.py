@@ -128,3 +128,19 @@ def test_thresholds_pool_the_seeds_of_every_code_path(tmp_path):
     assert entry["threshold"] >= 1.5 * entry["max"] > 0
     with pytest.raises(UserError, match="unknown code path"):
         regress.derive_thresholds(str(cfg), seeds=2, code_paths=("default", "avx9"))
+
+
+def test_make_reproduce_runs_every_method_at_budgets_where_the_guides_learn():
+    """``make reproduce``'s configs (read from the Makefile's recipe): every registered method, equal spp
+    at >= 256 spp and equal time at >= 60 s per cell, >= 2 seeds (the paired ratio to PT needs two), so
+    that its tables show the methods after training rather than their first pass."""
+    import os
+    import re
+    with open(os.path.join(config.ROOT, "Makefile")) as fh:
+        recipe = next(line for line in fh if "-m harness run" in line and "configs/" in line)
+    paths = re.findall(r"configs/[\w/-]+\.yaml", recipe)
+    exps = {e.budget_kind: e for e in (config.load(os.path.join(config.ROOT, p)) for p in paths)}
+    assert set(exps) == {"spp", "seconds"}, paths
+    assert exps["spp"].budget >= 256 and exps["seconds"].budget >= 60
+    for e in exps.values():
+        assert e.runs >= 2 and [m.method for m in e.methods] == methods.names(), e.name
