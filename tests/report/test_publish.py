@@ -250,7 +250,8 @@ def test_a_committed_published_curve_regenerates_byte_for_byte(folder, tmp_path)
 
 def test_the_readmes_headline_is_drawn_from_committed_results():
     """Every published folder or file the README names is in the repository, and the commit the README
-    names beside each published experiment is the one its cells ran on."""
+    names after a link to a published experiment (before the next link) is the one all its cells,
+    a curve's in every budget folder, ran on."""
     import json
     import re
     with open(os.path.join(config.ROOT, "README.md")) as fh:
@@ -259,9 +260,12 @@ def test_the_readmes_headline_is_drawn_from_committed_results():
     assert paths, "the README links no published result"
     for path in paths:
         assert os.path.exists(os.path.join(config.ROOT, path)), path
-    for name, commit in re.findall(r"\]\(results/published/([\w-]+)/table\.md\),? commit ([0-9a-f]{7})", text):
+    claims = re.findall(r"\]\(results/published/([\w-]+)/[^)]*\)[^\[]*?\bcommit ([0-9a-f]{7})", text)
+    assert claims, "the README names no commit beside a published result"
+    for name, commit in claims:
         commits = set()
-        for cell in glob.glob(os.path.join(config.ROOT, "results", "published", name, "cells", "*.json")):
+        for cell in glob.glob(os.path.join(config.ROOT, "results", "published", name, "**", "cells", "*.json"),
+                              recursive=True):
             with open(cell) as fh:
                 commits.add(json.load(fh)["row"]["commit"][:7])
         assert commits == {commit}, (name, commits)
